@@ -1,0 +1,28 @@
+# The same service `make serve` runs, as a container: CPU only, shipped checkpoint, data under /data.
+FROM python:3.11-slim-bookworm
+
+RUN apt-get update \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 \
+ && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+COPY requirements.lock pyproject.toml README.md ./
+# torch==2.13.0 from the CPU wheel index: the default index would pull a multi-GB CUDA build.
+RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu -r requirements.lock
+COPY prfusion_cli.py ./
+COPY model ./model
+COPY index ./index
+COPY service ./service
+COPY synth ./synth
+COPY evaluation ./evaluation
+RUN pip install --no-cache-dir --no-deps -e . \
+ && useradd --system --uid 10001 --home-dir /data prfusion \
+ && mkdir -p /data && chown prfusion /data
+
+USER prfusion
+ENV PRFUSION_DATA_DIR=/data \
+    OMP_NUM_THREADS=2
+VOLUME ["/data"]
+EXPOSE 8000
+# Binding 0.0.0.0 requires PRFUSION_API_KEYS (or PRFUSION_KEYS_FILE): the server refuses otherwise.
+CMD ["prfusion", "serve", "--host", "0.0.0.0", "--port", "8000"]
