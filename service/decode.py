@@ -1,0 +1,319 @@
+"""Upload decoding: images (PNG/JPEG) and point clouds (.bin, .npy, .pcd, .ply) into model inputs.
+
+Every check that can run on a header runs before the full decode, so a 100k x 100k PNG or a
+"500 million point" header is refused without allocating for it. Every failure is a
+:class:`~service.problems.Problem` (422) whose detail says what to change.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import struct
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from service.problems import Problem
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+NPY_MAGIC = b"\x93NUMPY"
+POINT_SUFFIXES = (".bin", ".npy", ".pcd", ".ply")
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_image_side: int = 4096
+    min_image_side: int = 16
+    max_points: int = 500_000
+    min_points: int = 64
+
+
+@dataclass
+class DecodedFrame:
+    """A validated frame: ``image`` H×W×3 uint8 RGB, ``points`` N×3 or N×4 float32 (all finite)."""
+
+    image: np.ndarray
+    points: np.ndarray
+    frame_sha256: str
+    dropped_points: int = 0
+
+
+def frame_sha256(image_bytes: bytes, points_bytes: bytes) -> str:
+    """The idempotency key of an upload: sha256 over the raw image bytes then the raw points bytes."""
+    digest = hashlib.sha256()
+    digest.update(image_bytes)
+    digest.update(points_bytes)
+    return digest.hexdigest()
+
+
+def _bad(slug: str, detail: str) -> Problem:
+    return Problem(422, slug, detail)
+
+
+# --------------------------------------------------------------------------- images
+
+
+def image_size_from_header(data: bytes) -> tuple[int, int] | None:
+    """(width, height) read from a PNG IHDR or a JPEG SOF marker; None when the header is not found."""
+    if data.startswith(PNG_SIGNATURE):
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            return None
+        width, height = struct.unpack(">II", data[16:24])
+        return int(width), int(height)
+    if data[:2] == b"\xff\xd8":
+        pos = 2
+        while pos + 4 <= len(data):
+            if data[pos] != 0xFF:
+                return None
+            marker = data[pos + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # standalone markers
+                pos += 2
+                continue
+            (length,) = struct.unpack(">H", data[pos + 2 : pos + 4])
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                if pos + 9 > len(data):
+                    return None
+                height, width = struct.unpack(">HH", data[pos + 5 : pos + 9])
+                return int(width), int(height)
+            if length < 2:
+                return None
+            pos += 2 + length
+        return None
+    return None
+
+
+def decode_image(data: bytes, limits: Limits) -> np.ndarray:
+    """PNG/JPEG bytes -> H×W×3 uint8 RGB, refusing oversized images from their header."""
+    if not data:
+        raise _bad("invalid-image", "image: the file is empty; send a PNG or JPEG")
+    if not (data.startswith(PNG_SIGNATURE) or data[:2] == b"\xff\xd8"):
+        raise _bad("invalid-image", "image: not a PNG or JPEG file (unrecognised signature)")
+    size = image_size_from_header(data)
+    if size is None:
+        raise _bad("invalid-image", "image: the PNG/JPEG header is truncated or malformed")
+    _check_image_size(*size, limits)
+    buffer = np.frombuffer(data, dtype=np.uint8)
+    try:
+        decoded = cv2.imdecode(buffer, cv2.IMREAD_COLOR)
+    except cv2.error:
+        decoded = None
+    if decoded is None or decoded.ndim != 3 or decoded.shape[2] != 3:
+        raise _bad("invalid-image", "image: the file could not be decoded (corrupt or unsupported PNG/JPEG)")
+    _check_image_size(decoded.shape[1], decoded.shape[0], limits)
+    return np.ascontiguousarray(cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB))
+
+
+def _check_image_size(width: int, height: int, limits: Limits) -> None:
+    side = limits.max_image_side
+    if width > limits.max_image_side or height > limits.max_image_side:
+        raise _bad(
+            "image-too-large",
+            f"image: {width}x{height} px exceeds the limit of {side}x{side}",
+        )
+    if width < limits.min_image_side or height < limits.min_image_side:
+        raise _bad(
+            "image-too-small",
+            f"image: {width}x{height} px is below the minimum of {limits.min_image_side} px per side",
+        )
+
+
+# --------------------------------------------------------------------------- points
+
+
+def sniff_points_format(data: bytes, filename: str | None) -> str:
+    """The point format from the file's magic bytes, else its suffix; raw ``.bin`` otherwise."""
+    head = data[:64].lstrip()
+    if data.startswith(NPY_MAGIC):
+        return ".npy"
+    if head.startswith(b"ply"):
+        return ".ply"
+    if head.startswith(b"# .PCD") or head.startswith(b"VERSION") or head.startswith(b"FIELDS"):
+        return ".pcd"
+    suffix = Path(filename or "").suffix.lower()
+    if suffix in (".npy", ".pcd", ".ply"):
+        raise _bad("invalid-points", f"points: the file is named {suffix} but has no {suffix} header")
+    return ".bin"
+
+
+def decode_points(data: bytes, filename: str | None, limits: Limits) -> tuple[np.ndarray, int]:
+    """Point file bytes -> (N×3|N×4 float32 finite points, number of non-finite rows dropped)."""
+    if not data:
+        raise _bad("invalid-points", "points: the file is empty")
+    fmt = sniff_points_format(data, filename)
+    if fmt == ".bin":
+        points = _decode_bin(data, limits)
+    elif fmt == ".npy":
+        points = _decode_npy(data, limits)
+    else:
+        points = _decode_open3d(data, fmt, limits)
+    finite = np.isfinite(points).all(axis=1)
+    dropped = int((~finite).sum())
+    points = np.ascontiguousarray(points[finite], dtype=np.float32)
+    if len(points) < limits.min_points:
+        raise _bad(
+            "too-few-points",
+            f"points: {len(points)} valid points after dropping {dropped} non-finite rows; "
+            f"at least {limits.min_points} are needed",
+        )
+    return points, dropped
+
+
+def _check_count(count: int, limits: Limits) -> None:
+    if count > limits.max_points:
+        raise _bad("too-many-points", f"points: {count} points exceed the limit of {limits.max_points}")
+
+
+def _decode_bin(data: bytes, limits: Limits) -> np.ndarray:
+    if len(data) % 16 != 0:
+        raise _bad(
+            "invalid-points",
+            f"points: a .bin file must be float32 N×4 (x, y, z, intensity), a multiple of 16 bytes; "
+            f"got {len(data)} bytes",
+        )
+    _check_count(len(data) // 16, limits)
+    return np.frombuffer(data, dtype="<f4").reshape(-1, 4)
+
+
+def _decode_npy(data: bytes, limits: Limits) -> np.ndarray:
+    stream = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(stream)
+        read_header = (
+            np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        )
+        shape, _fortran, dtype = read_header(stream)  # header only: no data allocated yet
+    except (ValueError, OSError, SyntaxError, TypeError) as err:
+        raise _bad("invalid-points", f"points: malformed .npy header ({err})") from err
+    if len(shape) != 2 or shape[1] not in (3, 4):
+        raise _bad("invalid-points", f"points: a .npy array must be N×3 or N×4, got shape {tuple(shape)}")
+    if dtype not in (np.dtype("<f4"), np.dtype("<f8"), np.dtype(">f4"), np.dtype(">f8")):
+        raise _bad("invalid-points", f"points: a .npy array must be float32 or float64, got {dtype}")
+    _check_count(int(shape[0]), limits)
+    stream.seek(0)
+    try:
+        array = np.load(stream, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise _bad("invalid-points", f"points: the .npy data is truncated or malformed ({err})") from err
+    return np.asarray(array, dtype=np.float32)
+
+
+def _header_count(data: bytes, fmt: str) -> int:
+    """Point count and xyz presence from a PCD/PLY text header (validated before open3d sees it)."""
+    head = data[:8192].decode("latin-1")
+    lines = [line.strip() for line in head.splitlines()]
+    count: int | None = None
+    fields: list[str] = []
+    try:
+        if fmt == ".pcd":
+            width = height = None
+            for line in lines:
+                key, _, rest = line.partition(" ")
+                if key == "FIELDS":
+                    fields = rest.split()
+                elif key == "POINTS":
+                    count = int(rest)
+                elif key == "WIDTH":
+                    width = int(rest)
+                elif key == "HEIGHT":
+                    height = int(rest)
+                elif key == "DATA":
+                    break
+            if count is None and width is not None and height is not None:
+                count = width * height
+        else:
+            in_vertex = False
+            for line in lines:
+                parts = line.split()
+                if line == "end_header":
+                    break
+                if len(parts) == 3 and parts[0] == "element":
+                    in_vertex = parts[1] == "vertex"
+                    if in_vertex:
+                        count = int(parts[2])
+                elif in_vertex and len(parts) >= 3 and parts[0] == "property":
+                    fields.append(parts[-1])
+    except ValueError as err:
+        raise _bad("invalid-points", f"points: malformed {fmt} header ({err})") from err
+    if count is None or count < 0:
+        raise _bad("invalid-points", f"points: the {fmt} header gives no point count")
+    if not {"x", "y", "z"} <= set(fields):
+        raise _bad("invalid-points", f"points: the {fmt} file has no x, y, z fields (fields: {fields})")
+    if fmt == ".ply":
+        _check_ply_payload(data, count)
+    return count
+
+
+_PLY_TYPE_BYTES = {
+    **dict.fromkeys(("char", "uchar", "int8", "uint8"), 1),
+    **dict.fromkeys(("short", "ushort", "int16", "uint16"), 2),
+    **dict.fromkeys(("int", "uint", "int32", "uint32", "float", "float32"), 4),
+    **dict.fromkeys(("double", "float64"), 8),
+}
+
+
+def _check_ply_payload(data: bytes, count: int) -> None:
+    """Open3D returns zero-filled points for a truncated PLY, so check the vertex payload is all there."""
+    end = data.find(b"end_header")
+    if end < 0:
+        raise _bad("invalid-points", "points: the .ply header has no end_header line")
+    header = data[:end].decode("latin-1").splitlines()
+    body = data[data.find(b"\n", end) + 1 :]
+    elements: list[str] = []
+    record = 0
+    for line in header:
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == "element":
+            elements.append(parts[1])
+        elif elements[-1:] == ["vertex"] and parts[:1] == ["property"]:
+            if parts[1] == "list" or parts[1] not in _PLY_TYPE_BYTES:
+                raise _bad(
+                    "invalid-points", f"points: unsupported .ply vertex property {' '.join(parts[1:])}"
+                )
+            record += _PLY_TYPE_BYTES[parts[1]]
+    if elements[:1] != ["vertex"]:
+        return  # other elements come first: leave the payload to open3d
+    if any(line.strip().startswith("format ascii") for line in header):
+        rows = sum(1 for row in body.split(b"\n") if row.strip())
+        if rows < count:
+            raise _bad(
+                "invalid-points", f"points: the .ply file declares {count} vertices but holds {rows} rows"
+            )
+    elif len(body) < count * record:
+        raise _bad(
+            "invalid-points",
+            f"points: the .ply file declares {count} vertices ({count * record} bytes) but holds {len(body)}",
+        )
+
+
+def _decode_open3d(data: bytes, fmt: str, limits: Limits) -> np.ndarray:
+    count = _header_count(data, fmt)
+    _check_count(count, limits)
+    import open3d as o3d  # heavy: only when a PCD/PLY upload arrives
+
+    with tempfile.NamedTemporaryFile(suffix=fmt) as handle:
+        handle.write(data)
+        handle.flush()
+        try:
+            cloud = o3d.t.io.read_point_cloud(handle.name)
+        except (RuntimeError, ValueError) as err:
+            raise _bad("invalid-points", f"points: could not read the {fmt} file ({err})") from err
+    if "positions" not in cloud.point:
+        raise _bad("invalid-points", f"points: the {fmt} file holds no readable points")
+    xyz = cloud.point.positions.numpy().astype(np.float32).reshape(-1, 3)
+    if "intensity" in cloud.point:
+        intensity = cloud.point.intensity.numpy().astype(np.float32).reshape(-1, 1)
+        if len(intensity) == len(xyz):
+            return np.concatenate([xyz, intensity], axis=1)
+    return xyz
+
+
+def decode_frame(
+    image_bytes: bytes, points_bytes: bytes, points_filename: str | None, limits: Limits
+) -> DecodedFrame:
+    image = decode_image(image_bytes, limits)
+    points, dropped = decode_points(points_bytes, points_filename, limits)
+    return DecodedFrame(image, points, frame_sha256(image_bytes, points_bytes), dropped)

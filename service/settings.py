@@ -1,0 +1,101 @@
+"""Service settings: one pydantic-settings object read from ``PRFUSION_*`` variables and CLI flags.
+
+Flags win over the environment, the environment wins over the defaults. Keys are parsed here so a
+typo in ``PRFUSION_API_KEYS`` stops the server at start instead of locking everyone out later.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+ROLES = ("reader", "operator", "admin")
+MiB = 1024 * 1024
+
+
+class Settings(BaseSettings):
+    """Everything the service can be configured with (env ``PRFUSION_<NAME>``)."""
+
+    model_config = SettingsConfigDict(env_prefix="PRFUSION_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    data_dir: Path = Path("var")
+    checkpoint: Path | None = None  # None: the shipped model/checkpoints/prfusion++.pt
+    device: str = "cpu"
+    api_keys: str = Field("", repr=False)  # "reader:TOKEN,operator:TOKEN,admin:TOKEN"
+    keys_file: Path | None = None  # same format, one or more per line, '#' comments
+
+    # Limits (DESIGN section 5).
+    max_body_bytes: int = Field(32 * MiB, ge=1024)
+    max_image_side: int = Field(4096, ge=16)  # each of width and height: 4096 x 4096 px at most
+    min_image_side: int = Field(16, ge=1)
+    max_points: int = Field(500_000, ge=1)
+    min_points: int = Field(64, ge=1)
+    max_batch: int = Field(64, ge=1, le=1024)  # frames per batch request
+    max_k: int = Field(100, ge=1)
+
+    # Inference: a micro-batching queue in front of the model.
+    micro_batch_size: int = Field(16, ge=1)
+    micro_batch_wait_ms: float = Field(4.0, ge=0.0)
+    workers: int = Field(1, ge=1, le=8)  # inference worker threads sharing the one model
+    torch_threads: int = Field(0, ge=0)  # 0: all cores of this machine
+    faiss_threads: int = Field(1, ge=0)
+
+    log_level: str = "info"
+    demo: bool = False
+
+    @field_validator("log_level")
+    @classmethod
+    def _known_level(cls, value: str) -> str:
+        if value.lower() not in {"debug", "info", "warning", "error"}:
+            raise ValueError("log_level must be debug, info, warning or error")
+        return value.lower()
+
+    def key_table(self) -> dict[str, str]:
+        """token -> role from ``api_keys`` and ``keys_file``; raises ValueError naming the bad entry."""
+        table: dict[str, str] = {}
+        sources = [("PRFUSION_API_KEYS", self.api_keys)]
+        if self.keys_file is not None:
+            try:
+                sources.append((str(self.keys_file), self.keys_file.read_text()))
+            except OSError as err:
+                raise ValueError(f"cannot read keys file {self.keys_file}: {err.strerror}") from err
+        for origin, text in sources:
+            table.update(parse_keys(text, origin))
+        return table
+
+    def is_loopback(self) -> bool:
+        return is_loopback_host(self.host)
+
+
+def parse_keys(text: str, origin: str = "keys") -> dict[str, str]:
+    """Parse ``role:TOKEN`` entries separated by commas or newlines (``#`` starts a comment)."""
+    table: dict[str, str] = {}
+    for line in text.splitlines():
+        line = line.split("#", 1)[0]
+        for entry in line.split(","):
+            entry = entry.strip()
+            if not entry:
+                continue
+            role, sep, token = entry.partition(":")
+            role, token = role.strip().lower(), token.strip()
+            if not sep or role not in ROLES or not token:
+                raise ValueError(
+                    f"{origin}: bad key entry {role + ':' if sep else '(no role)'}...; "
+                    f"expected role:TOKEN with role one of {', '.join(ROLES)}"
+                )
+            table[token] = role
+    return table
+
+
+def is_loopback_host(host: str) -> bool:
+    if host in {"localhost", "localhost.localdomain"}:
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
