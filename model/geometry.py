@@ -149,9 +149,7 @@ def calibration_error(T_true: np.ndarray, T_measured: np.ndarray) -> tuple[float
     return float(t_err), float(abs(np.arccos(cos)))
 
 
-def perturb_extrinsics(
-    T_true: np.ndarray, t_e: float, r_e: float, rng: np.random.Generator
-) -> np.ndarray:
+def perturb_extrinsics(T_true: np.ndarray, t_e: float, r_e: float, rng: np.random.Generator) -> np.ndarray:
     """Extrinsics with exactly translation error ``t_e`` (m) and rotation error ``r_e`` (rad).
 
     The error directions (translation vector and rotation axis) are uniform on the sphere.

@@ -1,0 +1,143 @@
+"""Model configurations: one default, and each variant as a small JSON override of it.
+
+A variant is a config, not a copy of the network: ``model/configs/<variant>.json`` names the variant
+and lists only the keys that differ from ``DEFAULT_CONFIG`` (the full PRFusion++). ``load_config``
+deep-merges it, applies caller overrides and checks the result, so training, serving and the
+benchmark all build the same network from the same dictionary.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+MAIN_VARIANTS = ("image-gem", "points", "late-fusion", "prfusion", "prfusion++")
+ABLATION_VARIANTS = (
+    "prfusion++-no-gfm",
+    "prfusion++-no-ndm",
+    "prfusion++-no-lfm",
+    "prfusion++-vanilla-attn",
+    "prfusion++-metric-no-ode",
+    "prfusion++-no-activation",
+)
+VARIANTS = MAIN_VARIANTS + ABLATION_VARIANTS
+
+DEFAULT_CONFIG: dict[str, Any] = {
+    "variant": "prfusion++",
+    # Which branches exist and how the descriptor is assembled.
+    #   "fusion": full cascade GFM -> (LFM) -> NDM -> GFM; "late": concat of pooled descriptors;
+    #   "image" / "points": one modality with GeM.
+    "head": "fusion",
+    "gfm": True,
+    "lfm": True,
+    "ndm": True,
+    "normalize_descriptor": True,
+    "channels": 128,
+    "preprocess": {
+        "image_width": 160,
+        "image_height": 120,
+        "image_mean": [0.45, 0.45, 0.45],
+        "image_std": [0.25, 0.25, 0.25],
+        "feature_stride": 8,
+        "max_range_m": 60.0,
+        "voxel_size_m": 1.0,
+        "token_voxel_size_m": 4.0,
+        "max_points": 16384,
+        "max_tokens_3d": 384,
+    },
+    "image_backbone": {"widths": [32, 64, 128]},
+    "point_backbone": {"point_width": 48, "voxel_width": 96, "knn": 8, "message_layers": 2},
+    "attention": {
+        "heads": 4,
+        # "ode": G_i from dg/dt = act(g W_g), g(0) = F_i; "direct": G_i = F_i W_g; "ones": vanilla attention.
+        "metric": "ode",
+        "activation": "relu",
+        "solver": "rk4",
+        "steps": 2,
+    },
+    "gfm_tokens_2d": 16,
+    "gfm_tokens_3d": 16,
+    "lfm_window": [1, 1],
+    "diffusion": {"k": 25, "solver": "rk4", "steps": 2, "key_dim": 64},
+}
+
+_HEADS = ("fusion", "late", "image", "points")
+_METRICS = ("ode", "direct", "ones")
+_ACTIVATIONS = ("relu", "identity")
+_FIXED_STEP_SOLVERS = ("euler", "midpoint", "rk4", "explicit_adams", "implicit_adams")
+
+
+def deep_merge(base: dict, override: dict) -> dict:
+    """A new dict: ``base`` with ``override`` merged in, recursing into nested dicts."""
+    merged = copy.deepcopy(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = copy.deepcopy(value)
+    return merged
+
+
+def variant_config_path(variant: str) -> Path:
+    return CONFIG_DIR / f"{variant}.json"
+
+
+def load_config(name_or_path: str | Path, overrides: dict | None = None) -> dict:
+    """The full config of a variant name (``prfusion++``) or a JSON file path, with ``overrides``."""
+    path = Path(name_or_path)
+    if path.suffix != ".json":
+        path = variant_config_path(str(name_or_path))
+        if not path.is_file():
+            raise FileNotFoundError(f"unknown model variant {name_or_path!r}; known: {', '.join(VARIANTS)}")
+    elif not path.is_file():
+        raise FileNotFoundError(f"model config {path} does not exist")
+    raw = json.loads(path.read_text())
+    raw.pop("comment", None)
+    config = deep_merge(DEFAULT_CONFIG, raw)
+    if overrides:
+        config = deep_merge(config, overrides)
+    validate_config(config)
+    return config
+
+
+def validate_config(config: dict) -> None:
+    """Raise ValueError naming the bad key, so a typo in a config fails at load, not mid-training."""
+    unknown = set(config) - set(DEFAULT_CONFIG) - {"training"}
+    if unknown:
+        raise ValueError(f"unknown config keys {sorted(unknown)}")
+    if config["head"] not in _HEADS:
+        raise ValueError(f"head must be one of {_HEADS}, got {config['head']!r}")
+    att = config["attention"]
+    if att["metric"] not in _METRICS:
+        raise ValueError(f"attention.metric must be one of {_METRICS}, got {att['metric']!r}")
+    if att["activation"] not in _ACTIVATIONS:
+        raise ValueError(f"attention.activation must be one of {_ACTIVATIONS}, got {att['activation']!r}")
+    for where, solver in (("attention", att["solver"]), ("diffusion", config["diffusion"]["solver"])):
+        if solver not in _FIXED_STEP_SOLVERS:
+            raise ValueError(
+                f"{where}.solver {solver!r} is not a fixed-step torchdiffeq solver ({_FIXED_STEP_SOLVERS}); "
+                "adaptive solvers have unbounded inference cost"
+            )
+    if config["channels"] % att["heads"]:
+        raise ValueError(f"channels {config['channels']} must be divisible by heads {att['heads']}")
+    pre = config["preprocess"]
+    if pre["token_voxel_size_m"] < pre["voxel_size_m"]:
+        raise ValueError("preprocess.token_voxel_size_m must be >= voxel_size_m")
+    if config["image_backbone"]["widths"][-1] != config["channels"]:
+        raise ValueError("image_backbone.widths[-1] must equal channels")
+
+
+def uses_images(config: dict) -> bool:
+    return config["head"] in ("fusion", "late", "image")
+
+
+def uses_points(config: dict) -> bool:
+    return config["head"] in ("fusion", "late", "points")
+
+
+def uses_calibration(config: dict) -> bool:
+    return config["head"] == "fusion" and bool(config["lfm"])

@@ -1,0 +1,103 @@
+"""The descriptor model as the service uses it: load a checkpoint, turn frames into descriptors.
+
+``embed`` is deterministic (eval mode, no random token sampling, canonical point order) and
+micro-batches internally, so any number of frames can be passed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.batch import collate
+from model.checkpoint import DEFAULT_CHECKPOINT, build_model, file_sha256, read_checkpoint
+from model.config import uses_calibration, uses_images, uses_points
+from model.geometry import Calibration
+from model.preprocess import FramePoints, PreparedFrame, PreprocessConfig, prepare_frame
+
+_BLANK_IMAGE = np.zeros((8, 8, 3), np.uint8)
+_NO_POINTS = np.zeros((0, 4), np.float32)
+
+
+class Embedder:
+    """Frames (image, points, rig) -> descriptors, for one checkpoint."""
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        config: dict,
+        checkpoint_sha256: str,
+        device: str = "cpu",
+        meta: dict | None = None,
+        checkpoint_path: Path | None = None,
+    ):
+        self.model = model.to(device).eval()
+        self.config = config
+        self.device = device
+        self.meta = meta or {}
+        self.checkpoint_path = checkpoint_path
+        self.variant: str = config["variant"]
+        self.descriptor_dim: int = int(model.descriptor_dim)
+        self.checkpoint_sha256: str = checkpoint_sha256
+        self.uses_calibration: bool = uses_calibration(config)
+        self.max_batch: int = 16
+        self.preprocess_config = PreprocessConfig.from_dict(config["preprocess"])
+        self._uses_images = uses_images(config)
+        self._uses_points = uses_points(config)
+
+    @classmethod
+    def load(cls, checkpoint: str | Path | None = None, device: str = "cpu") -> Embedder:
+        """Load a checkpoint (None: the shipped model/checkpoints/prfusion++.pt)."""
+        path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+        payload = read_checkpoint(path)
+        model = build_model(payload["config"])
+        missing, unexpected = model.load_state_dict(payload["state_dict"], strict=False)
+        if missing or unexpected:
+            raise ValueError(
+                f"{path}: weights do not match its config "
+                f"(missing {missing[:5]}, unexpected {unexpected[:5]})"
+            )
+        return cls(model, payload["config"], file_sha256(path), device, payload.get("meta"), path)
+
+    def lfm_applied(self, calib: Calibration | None) -> bool:
+        """Whether local (calibrated) fusion runs for a frame: False is PRFusion++'s no-rig fallback."""
+        return self.uses_calibration and calib is not None
+
+    def prepare(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> PreparedFrame:
+        """Shared preprocessing of one frame; unused modalities are replaced by a blank stand-in."""
+        image = image if self._uses_images else _BLANK_IMAGE
+        points = points if self._uses_points else _NO_POINTS
+        calib = calib if self.uses_calibration else None
+        return prepare_frame(image, points, calib, self.preprocess_config)
+
+    @torch.inference_mode()
+    def embed_prepared(self, frames: Sequence[PreparedFrame]) -> np.ndarray:
+        out = np.zeros((len(frames), self.descriptor_dim), dtype=np.float32)
+        for start in range(0, len(frames), self.max_batch):
+            batch = collate(frames[start : start + self.max_batch]).to(self.device)
+            out[start : start + len(frames[start : start + self.max_batch])] = (
+                self.model(batch).float().cpu().numpy()
+            )
+        return out
+
+    def embed(
+        self,
+        images: Sequence[np.ndarray],
+        points: Sequence[np.ndarray],
+        calibs: Sequence[Calibration | None],
+    ) -> np.ndarray:
+        """(B, descriptor_dim) float32 descriptors. images: H×W×3 uint8 RGB; points: N×3/N×4 in the
+        LiDAR frame; calibs: each frame's rig or None (LFM skipped for that frame)."""
+        if not (len(images) == len(points) == len(calibs)):
+            raise ValueError(
+                f"embed needs as many images, point clouds and calibrations; got "
+                f"{len(images)}, {len(points)}, {len(calibs)}"
+            )
+        prepared = [self.prepare(i, p, c) for i, p, c in zip(images, points, calibs, strict=True)]
+        return self.embed_prepared(prepared)
+
+
+__all__ = ["Embedder", "FramePoints", "PreparedFrame"]

@@ -1,0 +1,174 @@
+"""The three fusion modules of PRFusion / PRFusion++: GFM, LFM and NDM (paper sections 3-4)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torchdiffeq import odeint
+
+from model.layers import MLP, GeM, build_attention, masked_mean
+
+
+def strided_indices(n_valid: torch.Tensor, count: int, offset: torch.Tensor) -> torch.Tensor:
+    """B×count indices spread evenly over each frame's n_valid tokens, shifted by offset in [0, 1).
+
+    offset = 0.5 is the deterministic inference rule; a random offset per frame is the training rule.
+    Frames with fewer than ``count`` tokens repeat some.
+    """
+    steps = torch.arange(count, device=n_valid.device, dtype=torch.float64)
+    pos = (steps[None, :] + offset[:, None].double()) * n_valid[:, None].double() / count
+    idx = pos.floor().long()
+    return torch.minimum(idx, (n_valid[:, None] - 1).clamp(min=0))
+
+
+def _gather_tokens(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    return torch.gather(x, 1, idx.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
+
+
+class GlobalFusion(nn.Module):
+    """GFM: metric attention over 16 + 16 sampled tokens and both average-pooled tokens; its GeM
+    summary f_GFM is broadcast-added to F2D and F3D, which then pass per-modality MLPs."""
+
+    def __init__(self, channels: int, attention_cfg: dict, tokens_2d: int, tokens_3d: int):
+        super().__init__()
+        self.tokens_2d = tokens_2d
+        self.tokens_3d = tokens_3d
+        self.norm = nn.LayerNorm(channels)
+        self.attention = build_attention(channels, attention_cfg)
+        self.gem = GeM()
+        self.mlp_2d = MLP(channels)
+        self.mlp_3d = MLP(channels)
+
+    def _offsets(self, b: int, device: torch.device) -> torch.Tensor:
+        if self.training:
+            return torch.rand(b, device=device)
+        return torch.full((b,), 0.5, device=device)
+
+    def forward(self, f2d: torch.Tensor, f3d: torch.Tensor, mask3d: torch.Tensor):
+        b, hw, _ = f2d.shape
+        n_valid = mask3d.sum(dim=1)
+        idx2 = strided_indices(
+            torch.full((b,), hw, device=f2d.device), self.tokens_2d, self._offsets(b, f2d.device)
+        )
+        idx3 = strided_indices(n_valid, self.tokens_3d, self._offsets(b, f2d.device))
+        tokens = torch.cat(
+            [
+                _gather_tokens(f2d, idx2),
+                _gather_tokens(f3d, idx3),
+                f2d.mean(dim=1, keepdim=True),
+                masked_mean(f3d, mask3d).unsqueeze(1),
+            ],
+            dim=1,
+        )
+        fused = tokens + self.attention(self.norm(tokens))
+        f_gfm = self.gem(fused)
+        f2d = self.mlp_2d(f2d + f_gfm[:, None, :])
+        f3d = self.mlp_3d(f3d + f_gfm[:, None, :]) * mask3d.unsqueeze(-1)
+        return f2d, f3d, f_gfm
+
+
+class LocalFusion(nn.Module):
+    """LFM: metric attention inside each Δh×Δw window of the image feature grid, over the window's
+    pixel tokens and the 3D tokens projected into it, all windows at once (padded, masked).
+
+    Frames without a rig (``has_calib`` False) pass through unchanged: PRFusion++'s fallback.
+    """
+
+    def __init__(self, channels: int, attention_cfg: dict, grid: tuple[int, int], window: tuple[int, int]):
+        super().__init__()
+        rows, cols = grid
+        dh, dw = window
+        win_rows, win_cols = -(-rows // dh), -(-cols // dw)
+        self.n_windows = win_rows * win_cols
+        self.pixels_per_window = dh * dw
+        r = torch.arange(rows)[:, None].expand(rows, cols)
+        c = torch.arange(cols)[None, :].expand(rows, cols)
+        cell_window = ((r // dh) * win_cols + (c // dw)).reshape(-1)
+        slot = ((r % dh) * dw + (c % dw)).reshape(-1)
+        pixel_index = torch.zeros(self.n_windows, self.pixels_per_window, dtype=torch.long)
+        pixel_valid = torch.zeros(self.n_windows, self.pixels_per_window, dtype=torch.bool)
+        pixel_index[cell_window, slot] = torch.arange(rows * cols)
+        pixel_valid[cell_window, slot] = True
+        self.register_buffer("cell_window", cell_window, persistent=False)
+        self.register_buffer("pixel_index", pixel_index, persistent=False)
+        self.register_buffer("pixel_valid", pixel_valid, persistent=False)
+        self.norm_2d = nn.LayerNorm(channels)
+        self.norm_3d = nn.LayerNorm(channels)
+        self.attention = build_attention(channels, attention_cfg)
+        self.mlp_2d = MLP(channels)
+        self.mlp_3d = MLP(channels)
+
+    def window_of_tokens(self, token_cell: torch.Tensor, mask3d: torch.Tensor) -> torch.Tensor:
+        """B×N window id of each 3D token, -1 for tokens outside the image and padding."""
+        win = self.cell_window[token_cell.clamp(min=0)]
+        return torch.where((token_cell >= 0) & mask3d, win, torch.full_like(win, -1))
+
+    def forward(self, f2d, f3d, token_cell, mask3d, has_calib):
+        b, n, c = f3d.shape
+        p = self.pixels_per_window
+        window = self.window_of_tokens(token_cell, mask3d)
+        seen = (window >= 0) & has_calib[:, None]
+        flat_pos = torch.nonzero(seen.reshape(-1), as_tuple=True)[0]
+        batch_of = flat_pos // n
+        keys = batch_of * self.n_windows + window.reshape(-1)[flat_pos]
+        keys, order = torch.sort(keys, stable=True)
+        flat_pos = flat_pos[order]
+        counts = torch.bincount(keys, minlength=b * self.n_windows)
+        per_window = max(int(counts.max()) if len(keys) else 0, 1)
+        starts = torch.cumsum(counts, 0) - counts
+        slots = keys * per_window + (torch.arange(len(keys), device=keys.device) - starts[keys])
+
+        x2 = self.norm_2d(f2d)
+        x3 = self.norm_3d(f3d).reshape(b * n, c)
+        points_in = x3.new_zeros(b * self.n_windows * per_window, c)
+        points_in[slots] = x3[flat_pos]
+        points_mask = torch.zeros(b * self.n_windows * per_window, dtype=torch.bool, device=f3d.device)
+        points_mask[slots] = True
+        pixels_in = x2[:, self.pixel_index.reshape(-1)].view(b, self.n_windows, p, c)
+        tokens = torch.cat([pixels_in, points_in.view(b, self.n_windows, per_window, c)], dim=2)
+        mask = torch.cat(
+            [
+                self.pixel_valid[None].expand(b, -1, -1),
+                points_mask.view(b, self.n_windows, per_window),
+            ],
+            dim=2,
+        )
+        out = self.attention(tokens, mask)
+
+        valid = self.pixel_valid.reshape(-1)
+        delta_2d = torch.zeros_like(f2d)
+        delta_2d[:, self.pixel_index.reshape(-1)[valid]] = out[:, :, :p].reshape(b, -1, c)[:, valid]
+        delta_3d = f3d.new_zeros(b * n, c)
+        delta_3d[flat_pos] = out[:, :, p:].reshape(-1, c)[slots]
+        new_2d = self.mlp_2d(f2d + delta_2d)
+        new_3d = self.mlp_3d(f3d + delta_3d.view(b, n, c)) * mask3d.unsqueeze(-1)
+        keep = has_calib[:, None, None]
+        return torch.where(keep, new_2d, f2d), torch.where(keep, new_3d, f3d)
+
+
+class NeuralDiffusion(nn.Module):
+    """NDM: Beltrami-style diffusion of image tokens, dX/dt = (A(X) - I) X W_X with
+    A = softmax over the top-K of (X W_Y)(X W_Y)^T, solved with a fixed-step solver over [0, 1]."""
+
+    def __init__(self, channels: int, k: int, key_dim: int, solver: str, steps: int):
+        super().__init__()
+        self.k = k
+        self.key_dim = key_dim
+        self.solver = solver
+        self.step_size = 1.0 / steps
+        self.w_y = nn.Linear(channels, key_dim, bias=False)
+        self.w_x = nn.Linear(channels, channels, bias=False)
+
+    def adjacency(self, x: torch.Tensor) -> torch.Tensor:
+        """Dense B×L×L row-stochastic matrix that is non-zero on each row's top-K similarities."""
+        y = self.w_y(x)
+        sim = torch.einsum("bid,bjd->bij", y, y) / self.key_dim**0.5
+        top = sim.topk(min(self.k, sim.shape[-1]), dim=-1)
+        return torch.zeros_like(sim).scatter_(-1, top.indices, torch.softmax(top.values, dim=-1))
+
+    def dynamics(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        return self.w_x(torch.bmm(self.adjacency(x), x) - x)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        t = torch.tensor([0.0, 1.0], dtype=x.dtype, device=x.device)
+        return odeint(self.dynamics, x, t, method=self.solver, options={"step_size": self.step_size})[-1]

@@ -1,0 +1,133 @@
+"""Building blocks: GeM pooling, the neural-ODE manifold metric, and manifold metric attention.
+
+Attention follows the paper: a_ij = softmax_j(<q_i, k_j>_diag(G_i)) = softmax_j(sum_d q_id G_id k_jd),
+per head, where G_i is the metric at token i. With G_i = 1 it is ordinary dot-product attention.
+Unlike the authors' code we scale scores by 1/sqrt(head_dim) (for both), which keeps softmax
+well-conditioned from a random initialisation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+from torchdiffeq import odeint
+
+
+def gem(x: torch.Tensor, p: torch.Tensor | float, mask: torch.Tensor | None = None, eps: float = 1e-6):
+    """Generalised mean over dim -2: (mean_i clamp(x_i, eps)^p)^(1/p); ``mask`` (…×N) drops tokens."""
+    powered = x.clamp(min=eps).pow(p)
+    if mask is None:
+        mean = powered.mean(dim=-2)
+    else:
+        m = mask.unsqueeze(-1).to(x.dtype)
+        mean = (powered * m).sum(dim=-2) / m.sum(dim=-2).clamp(min=1.0)
+    return mean.clamp(min=eps).pow(1.0 / p)
+
+
+class GeM(nn.Module):
+    """GeM pooling with a learnable exponent p (Radenović et al.), as the paper's eq. (gem)."""
+
+    def __init__(self, p: float = 3.0):
+        super().__init__()
+        self.p = nn.Parameter(torch.tensor(float(p)))
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        return gem(x, self.p.clamp(min=1.0), mask)
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    if mask is None:
+        return x.mean(dim=-2)
+    m = mask.unsqueeze(-1).to(x.dtype)
+    return (x * m).sum(dim=-2) / m.sum(dim=-2).clamp(min=1.0)
+
+
+class MLP(nn.Module):
+    """Residual pre-norm MLP: x + W2 relu(W1 LN(x))."""
+
+    def __init__(self, channels: int, hidden: int | None = None):
+        super().__init__()
+        hidden = hidden or 2 * channels
+        self.norm = nn.LayerNorm(channels)
+        self.fc1 = nn.Linear(channels, hidden)
+        self.fc2 = nn.Linear(hidden, channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.fc2(torch.relu(self.fc1(self.norm(x))))
+
+
+class _MetricDynamics(nn.Module):
+    """dg/dt = act(g W_g): the right-hand side handed to torchdiffeq."""
+
+    def __init__(self, channels: int, activation: str):
+        super().__init__()
+        self.w_g = nn.Linear(channels, channels, bias=False)
+        nn.init.normal_(self.w_g.weight, std=0.5 / math.sqrt(channels))
+        self.activation = torch.relu if activation == "relu" else (lambda t: t)
+
+    def forward(self, t: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        return self.activation(self.w_g(g))
+
+
+class ManifoldMetric(nn.Module):
+    """The per-token diagonal metric G_i.
+
+    ``ode``: solve dg/dt = act(g W_g) from g(0) = F_i over t in [0, 1] with a fixed-step solver
+    (bounded cost); ``direct``: G_i = F_i W_g (the "without ODE" ablation); ``ones``: G_i = 1.
+    """
+
+    def __init__(
+        self, channels: int, kind: str = "ode", activation: str = "relu", solver: str = "rk4", steps=2
+    ):
+        super().__init__()
+        self.kind = kind
+        self.solver = solver
+        self.step_size = 1.0 / steps
+        if kind in ("ode", "direct"):
+            self.dynamics = _MetricDynamics(channels, activation)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.kind == "ones":
+            return torch.ones_like(x)
+        if self.kind == "direct":
+            return self.dynamics.w_g(x)
+        t = torch.tensor([0.0, 1.0], dtype=x.dtype, device=x.device)
+        return odeint(self.dynamics, x, t, method=self.solver, options={"step_size": self.step_size})[-1]
+
+
+class MetricAttention(nn.Module):
+    """Multi-head manifold metric attention over groups of tokens (…×L×c) with a key mask (…×L)."""
+
+    def __init__(self, channels: int, heads: int, metric: ManifoldMetric):
+        super().__init__()
+        self.heads = heads
+        self.head_dim = channels // heads
+        self.q = nn.Linear(channels, channels, bias=False)
+        self.k = nn.Linear(channels, channels, bias=False)
+        self.v = nn.Linear(channels, channels, bias=False)
+        self.out = nn.Linear(channels, channels)
+        self.metric = metric
+
+    def attention_weights(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """a_ij per head: …×heads×L×L."""
+        shape = (*x.shape[:-1], self.heads, self.head_dim)
+        q = self.q(x).view(shape)
+        k = self.k(x).view(shape)
+        g = self.metric(x).view(shape)
+        scores = torch.einsum("...ihd,...jhd->...hij", q * g, k) / math.sqrt(self.head_dim)
+        if mask is not None:
+            scores = scores.masked_fill(~mask[..., None, None, :], float("-inf"))
+        return torch.softmax(scores, dim=-1)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        weights = self.attention_weights(x, mask)
+        v = self.v(x).view(*x.shape[:-1], self.heads, self.head_dim)
+        mixed = torch.einsum("...hij,...jhd->...ihd", weights, v).reshape(x.shape)
+        return self.out(mixed)
+
+
+def build_attention(channels: int, cfg: dict) -> MetricAttention:
+    metric = ManifoldMetric(channels, cfg["metric"], cfg["activation"], cfg["solver"], cfg["steps"])
+    return MetricAttention(channels, cfg["heads"], metric)

@@ -1,0 +1,81 @@
+"""PlaceNet: every variant's network, assembled from its config (model/config.py).
+
+Fusion cascade (paper Fig. 2): backbones -> GFM -> (LFM) -> NDM -> GFM, descriptor
+f = f_GFM || GeM(F2D) || GeM(F3D). Baselines reuse the same backbones and GeM heads, so variants
+differ only in which modules the config switches on.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model.backbones import ImageBackbone, PointBackbone
+from model.batch import Batch
+from model.config import uses_images, uses_points
+from model.fusion import GlobalFusion, LocalFusion, NeuralDiffusion
+from model.layers import GeM
+from model.preprocess import PreprocessConfig
+
+
+def descriptor_dim(config: dict) -> int:
+    c = config["channels"]
+    head = config["head"]
+    if head in ("image", "points"):
+        return c
+    if head == "late":
+        return 2 * c
+    return 3 * c if config["gfm"] else 2 * c
+
+
+class PlaceNet(nn.Module):
+    def __init__(self, config: dict):
+        super().__init__()
+        self.config = config
+        c = config["channels"]
+        self.head = config["head"]
+        self.preprocess_config = PreprocessConfig.from_dict(config["preprocess"])
+        self.descriptor_dim = descriptor_dim(config)
+        if uses_images(config):
+            self.image_backbone = ImageBackbone(config["image_backbone"]["widths"])
+            self.gem_2d = GeM()
+        if uses_points(config):
+            self.point_backbone = PointBackbone(c, **config["point_backbone"])
+            self.gem_3d = GeM()
+        self.gfm_in = self.gfm_out = self.lfm = self.ndm = None
+        if self.head == "fusion":
+            att = config["attention"]
+            if config["gfm"]:
+                self.gfm_in = GlobalFusion(c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"])
+                self.gfm_out = GlobalFusion(c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"])
+            if config["lfm"]:
+                grid = self.preprocess_config.feature_grid
+                self.lfm = LocalFusion(c, att, grid, tuple(config["lfm_window"]))
+            if config["ndm"]:
+                nd = config["diffusion"]
+                self.ndm = NeuralDiffusion(c, nd["k"], nd["key_dim"], nd["solver"], nd["steps"])
+
+    def forward(self, batch: Batch) -> torch.Tensor:
+        parts: list[torch.Tensor] = []
+        mask = batch.token_mask
+        f2d = self.image_backbone(batch.images)[0] if uses_images(self.config) else None
+        f3d = self.point_backbone(batch) if uses_points(self.config) else None
+        if self.head == "fusion":
+            if self.gfm_in is not None:
+                f2d, f3d, _ = self.gfm_in(f2d, f3d, mask)
+            if self.lfm is not None:
+                f2d, f3d = self.lfm(f2d, f3d, batch.token_cell, mask, batch.has_calib)
+            if self.ndm is not None:
+                f2d = self.ndm(f2d)
+            if self.gfm_out is not None:
+                f2d, f3d, f_gfm = self.gfm_out(f2d, f3d, mask)
+                parts.append(f_gfm)
+        if f2d is not None:
+            parts.append(self.gem_2d(f2d))
+        if f3d is not None:
+            parts.append(self.gem_3d(f3d, mask))
+        descriptor = torch.cat(parts, dim=1)
+        if self.config["normalize_descriptor"]:
+            descriptor = F.normalize(descriptor, dim=1)
+        return descriptor

@@ -1,0 +1,218 @@
+"""Preprocessing shared by training and serving: one frame in, fixed-size numeric arrays out.
+
+Everything here is deterministic and independent of the order of the LiDAR points: points are put
+in a canonical order (by voxel, then coordinates) before anything is capped or summed, so a
+permuted scan gives bit-identical arrays. The network sees three point levels:
+points -> 1 m voxels (per-voxel PointNet) -> coarser token voxels (F3D tokens, each with its xyz).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from model.geometry import Calibration, project_points
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    image_width: int = 160
+    image_height: int = 120
+    image_mean: tuple[float, float, float] = (0.45, 0.45, 0.45)
+    image_std: tuple[float, float, float] = (0.25, 0.25, 0.25)
+    feature_stride: int = 8
+    max_range_m: float = 60.0
+    voxel_size_m: float = 1.0
+    token_voxel_size_m: float = 4.0
+    max_points: int = 16384
+    max_tokens_3d: int = 384
+
+    @classmethod
+    def from_dict(cls, data: dict) -> PreprocessConfig:
+        fields = {k: (tuple(v) if isinstance(v, list) else v) for k, v in data.items()}
+        return cls(**fields)
+
+    @property
+    def feature_grid(self) -> tuple[int, int]:
+        """(rows, cols) of the image feature map the CNN produces."""
+        return self.image_height // self.feature_stride, self.image_width // self.feature_stride
+
+
+@dataclass
+class FramePoints:
+    """A scan as the point backbone consumes it (one frame; batching lives in model/batch.py)."""
+
+    point_feats: np.ndarray  # P×6 float32: offset to its voxel centroid / voxel, intensity, z/3, range/max
+    point_voxel: np.ndarray  # P int64: row in voxel_feats
+    voxel_feats: np.ndarray  # M×4 float32: voxel centroid offset to its token centroid / token voxel, log n
+    voxel_token: np.ndarray  # M int64: row in token_xyz
+    token_xyz: np.ndarray  # N×3 float32: centroid of the token's points, LiDAR frame (metres)
+    token_feats: np.ndarray  # N×4 float32: xyz / max_range, log n
+
+
+@dataclass
+class PreparedFrame:
+    image: np.ndarray  # 3×H×W float32, normalised
+    points: FramePoints
+    token_cell: np.ndarray  # N int64: feature-grid cell (row * cols + col) of each token, -1 if unseen
+    has_calib: bool
+
+
+def preprocess_image(image: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
+    """H×W×3 uint8 RGB of any size -> 3×h×w float32 (area-resized, normalised)."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image must be H×W×3 RGB, got shape {image.shape}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {image.dtype}")
+    if image.shape[0] < 8 or image.shape[1] < 8:
+        raise ValueError(f"image {image.shape[1]}×{image.shape[0]} is too small (need at least 8×8)")
+    resized = cv2.resize(image, (cfg.image_width, cfg.image_height), interpolation=cv2.INTER_AREA)
+    mean = np.asarray(cfg.image_mean, dtype=np.float32)
+    std = np.asarray(cfg.image_std, dtype=np.float32)
+    normalised = (resized.astype(np.float32) / 255.0 - mean) / std
+    return np.ascontiguousarray(normalised.transpose(2, 0, 1))
+
+
+def clean_points(points: np.ndarray, max_range_m: float) -> np.ndarray:
+    """N×3 or N×4 -> M×4 float64 (x, y, z, intensity): finite rows within range, canonical order."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] not in (3, 4):
+        raise ValueError(f"points must be N×3 or N×4, got shape {points.shape}")
+    points = points.astype(np.float64)
+    if points.shape[1] == 3:
+        points = np.concatenate([points, np.zeros((len(points), 1))], axis=1)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    rng = np.linalg.norm(points[:, :3], axis=1)
+    points = points[(rng <= max_range_m) & (rng > 1e-3)]
+    return points
+
+
+def canonical_order(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Indices sorting points by (voxel cell, x, y, z, intensity): the same set gives the same order."""
+    cells = np.floor(points[:, :3] / voxel_size_m)
+    keys = (points[:, 3], points[:, 2], points[:, 1], points[:, 0], cells[:, 2], cells[:, 1], cells[:, 0])
+    return np.lexsort(keys)
+
+
+def _group(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unique rows (lexicographic), inverse index, and counts."""
+    unique, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    return unique, inverse.reshape(-1), counts
+
+
+def _segment_mean(values: np.ndarray, index: np.ndarray, n: int, counts: np.ndarray) -> np.ndarray:
+    sums = np.stack(
+        [np.bincount(index, weights=values[:, d], minlength=n) for d in range(values.shape[1])], 1
+    )
+    return sums / counts[:, None]
+
+
+def _empty_points() -> FramePoints:
+    """A scan with no usable point: one zero token, so every variant still produces a descriptor."""
+    return FramePoints(
+        point_feats=np.zeros((1, 6), np.float32),
+        point_voxel=np.zeros(1, np.int64),
+        voxel_feats=np.zeros((1, 4), np.float32),
+        voxel_token=np.zeros(1, np.int64),
+        token_xyz=np.zeros((1, 3), np.float32),
+        token_feats=np.zeros((1, 4), np.float32),
+    )
+
+
+def preprocess_points(points: np.ndarray, cfg: PreprocessConfig) -> FramePoints:
+    """Crop, order canonically, cap, and voxelise a scan at two levels (see module docstring).
+
+    Caps are deterministic: beyond ``max_points`` an evenly strided subset of the canonical order is
+    kept; beyond ``max_tokens_3d`` the tokens nearest the sensor are kept (ties: lexicographic).
+    """
+    pts = clean_points(points, cfg.max_range_m)
+    if len(pts) == 0:
+        return _empty_points()
+    pts = pts[canonical_order(pts, cfg.voxel_size_m)]
+    if len(pts) > cfg.max_points:
+        keep = (np.arange(cfg.max_points, dtype=np.int64) * len(pts)) // cfg.max_points
+        pts = pts[keep]
+    xyz = pts[:, :3]
+
+    token_cells, point_token, _ = _group(np.floor(xyz / cfg.token_voxel_size_m).astype(np.int64))
+    n_tokens = len(token_cells)
+    if n_tokens > cfg.max_tokens_3d:
+        counts = np.bincount(point_token, minlength=n_tokens)
+        centroid = _segment_mean(xyz, point_token, n_tokens, counts)
+        order = np.lexsort((np.arange(n_tokens), np.linalg.norm(centroid, axis=1)))
+        kept = np.sort(order[: cfg.max_tokens_3d])
+        new_id = np.full(n_tokens, -1, dtype=np.int64)
+        new_id[kept] = np.arange(len(kept))
+        keep_points = new_id[point_token] >= 0
+        pts, xyz = pts[keep_points], xyz[keep_points]
+        point_token = new_id[point_token[keep_points]]
+        n_tokens = len(kept)
+    token_counts = np.bincount(point_token, minlength=n_tokens)
+    token_xyz = _segment_mean(xyz, point_token, n_tokens, token_counts)
+
+    cells0 = np.floor(xyz / cfg.voxel_size_m).astype(np.int64)
+    voxel_keys = np.concatenate([point_token[:, None], cells0], axis=1)
+    voxel_rows, point_voxel, voxel_counts = _group(voxel_keys)
+    voxel_token = voxel_rows[:, 0]
+    voxel_xyz = _segment_mean(xyz, point_voxel, len(voxel_rows), voxel_counts)
+
+    rng = np.linalg.norm(xyz, axis=1)
+    point_feats = np.concatenate(
+        [
+            (xyz - voxel_xyz[point_voxel]) / cfg.voxel_size_m,
+            pts[:, 3:4],
+            xyz[:, 2:3] / 3.0,
+            rng[:, None] / cfg.max_range_m,
+        ],
+        axis=1,
+    )
+    voxel_feats = np.concatenate(
+        [
+            (voxel_xyz - token_xyz[voxel_token]) / cfg.token_voxel_size_m,
+            np.log1p(voxel_counts)[:, None] / 3.0,
+        ],
+        axis=1,
+    )
+    token_feats = np.concatenate([token_xyz / cfg.max_range_m, np.log1p(token_counts)[:, None] / 6.0], axis=1)
+    return FramePoints(
+        point_feats=point_feats.astype(np.float32),
+        point_voxel=point_voxel.astype(np.int64),
+        voxel_feats=voxel_feats.astype(np.float32),
+        voxel_token=voxel_token.astype(np.int64),
+        token_xyz=token_xyz.astype(np.float32),
+        token_feats=token_feats.astype(np.float32),
+    )
+
+
+def project_tokens(token_xyz: np.ndarray, calib: Calibration | None, cfg: PreprocessConfig) -> np.ndarray:
+    """Feature-grid cell of each 3D token seen by the camera (-1 otherwise, and for every token without
+    a rig). The rig's intrinsics describe the image as recorded; they are rescaled to the feature grid."""
+    rows, cols = cfg.feature_grid
+    if calib is None or len(token_xyz) == 0:
+        return np.full(len(token_xyz), -1, dtype=np.int64)
+    k = calib.intrinsics
+    grid_calib = Calibration(k.scaled(cols / k.width, rows / k.height), calib.T_cam_lidar)
+    uv, depth, _ = project_points(np.asarray(token_xyz, dtype=np.float64), grid_calib)
+    with np.errstate(invalid="ignore"):
+        col = np.floor(uv[:, 0] + 0.5)
+        row = np.floor(uv[:, 1] + 0.5)
+        seen = (depth > 0.1) & (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
+    cells = np.full(len(token_xyz), -1, dtype=np.int64)
+    cells[seen] = (row[seen] * cols + col[seen]).astype(np.int64)
+    return cells
+
+
+def prepare_frame(
+    image: np.ndarray, points: np.ndarray, calib: Calibration | None, cfg: PreprocessConfig
+) -> PreparedFrame:
+    """The whole shared preprocessing of one frame."""
+    frame_points = preprocess_points(points, cfg)
+    return PreparedFrame(
+        image=preprocess_image(image, cfg),
+        points=frame_points,
+        token_cell=project_tokens(frame_points.token_xyz, calib, cfg),
+        has_calib=calib is not None,
+    )
