@@ -1,0 +1,105 @@
+"""From an uploaded (image, points, meta) triple to what the model needs: decoded arrays + rig.
+
+Shared by the enroll, query and descriptor routes and by the demo enrollment, so every path
+validates a frame the same way.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import TypeVar
+
+import numpy as np
+from fastapi import UploadFile
+from pydantic import BaseModel, ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from model.geometry import Calibration, project_points
+from service.decode import DecodedFrame, Limits, decode_frame
+from service.problems import Problem
+from synth.rig import SYNTHTOWN_CALIBRATION
+
+M = TypeVar("M", bound=BaseModel)
+DEFAULT_RIG_ID = "default"
+_PROJECTION_SAMPLE = 20_000
+
+
+def parse_meta(text: str | None, model: type[M], what: str = "meta") -> M:
+    """``meta`` form text -> model; 422 naming the field when the JSON or a value is wrong."""
+    if text is None or not text.strip():
+        data: object = {}
+    else:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise Problem(
+                422, "invalid-meta", f"{what}: not valid JSON ({err.msg} at position {err.pos})"
+            ) from err
+    if not isinstance(data, dict):
+        raise Problem(422, "invalid-meta", f"{what}: must be a JSON object, got {type(data).__name__}")
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        issues = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or what}: {e['msg']}" for e in err.errors(include_url=False)
+        )
+        raise Problem(422, "invalid-meta", f"{what}: {issues}") from err
+
+
+async def read_frame(image: UploadFile, points: UploadFile, limits: Limits, label: str = "") -> DecodedFrame:
+    """Read both uploads and decode them off the event loop; ``label`` prefixes errors in batches."""
+    image_bytes = await image.read()
+    points_bytes = await points.read()
+    try:
+        return await run_in_threadpool(decode_frame, image_bytes, points_bytes, points.filename, limits)
+    except Problem as problem:
+        if label:
+            problem.detail = f"{label}: {problem.detail}"
+        raise
+
+
+@dataclass(frozen=True)
+class RigChoice:
+    """The calibration handed to the model (None: no local fusion) and why."""
+
+    calib: Calibration | None
+    rig_id: str | None
+    lfm: bool
+    note: str = ""
+
+
+def rig_calibration(rig_id: str | None, stored: dict | None) -> Calibration:
+    """The calibration of ``rig_id``: a stored rig, else the SynthTown default for "default"/None."""
+    if stored is not None:
+        return Calibration.from_dict(stored)
+    if rig_id in (None, DEFAULT_RIG_ID):
+        return SYNTHTOWN_CALIBRATION
+    raise Problem(422, "unknown-rig", f"rig_id {rig_id!r} is not registered; PUT /v1/rigs/{rig_id} first")
+
+
+def fit_calibration(calib: Calibration, frame: DecodedFrame) -> tuple[Calibration | None, str]:
+    """The rig adapted to the uploaded image size, or None (with the reason) when it cannot be used."""
+    height, width = frame.image.shape[:2]
+    k = calib.intrinsics
+    if (width, height) != (k.width, k.height):
+        sx, sy = width / k.width, height / k.height
+        if abs(sx - sy) > 0.01 * max(sx, sy):
+            return None, f"image {width}x{height} does not match the rig's {k.width}x{k.height} aspect ratio"
+        calib = Calibration(k.scaled(sx, sy), calib.T_cam_lidar)
+    xyz = frame.points[:: max(1, len(frame.points) // _PROJECTION_SAMPLE), :3]
+    _uv, _depth, valid = project_points(xyz, calib)
+    if not np.any(valid):
+        return None, "no LiDAR point projects into the image with this rig"
+    return calib, ""
+
+
+def choose_rig(
+    rig_id: str | None, stored: dict | None, frame: DecodedFrame, model_uses_calibration: bool
+) -> RigChoice:
+    calib = rig_calibration(rig_id, stored)  # unknown rig -> 422 even for models without LFM
+    used_id = rig_id or DEFAULT_RIG_ID
+    if not model_uses_calibration:
+        return RigChoice(None, used_id, False, "the model does not use calibration")
+    fitted, note = fit_calibration(calib, frame)
+    return RigChoice(fitted, used_id, fitted is not None, note)

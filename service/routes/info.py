@@ -1,0 +1,81 @@
+"""Model and index information, and the admin maintenance actions (snapshot, rebuild)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Depends
+
+from service.problems import problem_responses
+from service.routes.deps import ready_service, require_admin, require_reader
+from service.routes.schemas import InfoResponse
+from service.state import ServiceState
+
+router = APIRouter(tags=["info"])
+
+
+@router.get(
+    "/v1/info",
+    response_model=InfoResponse,
+    summary="model name, descriptor size, checkpoint hash, index type and size",
+    dependencies=[Depends(require_reader)],
+    responses=problem_responses(401, 403, 503),
+)
+async def info(state: ServiceState = Depends(ready_service)) -> InfoResponse:
+    index_info: dict[str, Any] = await state.in_store(state.store.info)
+    places = int(index_info.get("places", await state.refresh_places()))
+    state.metrics.places.set(places)
+    embedder = state.embedder
+    limits = state.limits
+    settings = state.settings
+    return InfoResponse(
+        model=embedder.variant,
+        descriptor_dim=embedder.descriptor_dim,
+        checkpoint_sha256=embedder.checkpoint_sha256,
+        uses_calibration=bool(embedder.uses_calibration),
+        index_backend=index_info.get("backend"),
+        index_type=index_info.get("index_type"),
+        places=places,
+        index=_json_safe(index_info),
+        limits={
+            "max_body_bytes": settings.max_body_bytes,
+            "max_image_side": limits.max_image_side,
+            "max_points": limits.max_points,
+            "min_points": limits.min_points,
+            "max_batch": settings.max_batch,
+            "max_k": settings.max_k,
+        },
+    )
+
+
+@router.post(
+    "/v1/admin/snapshot",
+    summary="write a FAISS snapshot now",
+    dependencies=[Depends(require_admin)],
+    responses=problem_responses(401, 403, 503),
+)
+async def snapshot(state: ServiceState = Depends(ready_service)) -> dict[str, Any]:
+    return _json_safe(await state.in_store(state.store.snapshot))
+
+
+@router.post(
+    "/v1/admin/rebuild",
+    summary="rebuild the ANN index from SQLite",
+    dependencies=[Depends(require_admin)],
+    responses=problem_responses(401, 403, 503),
+)
+async def rebuild(state: ServiceState = Depends(ready_service)) -> dict[str, Any]:
+    return _json_safe(await state.in_store(state.store.rebuild))
+
+
+def _json_safe(value: Any) -> Any:
+    """Store info may hold paths or numpy scalars; make it plain JSON."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    if hasattr(value, "item"):
+        return value.item()
+    return str(value)

@@ -1,0 +1,202 @@
+"""Request and response models of API v1 (DESIGN section 5), with the examples shown in /docs."""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+ID_PATTERN = r"^[A-Za-z0-9._-]{1,128}$"
+SECTION_PATTERN = r"^[A-Za-z0-9._:@+-]{1,128}$"
+MAX_TAGS = 32
+
+
+def _finite(value: float) -> float:
+    if not math.isfinite(value):
+        raise ValueError("must be a finite number")
+    return value
+
+
+class EnrollMeta(BaseModel):
+    """``meta`` of an enrollment: where the frame was taken and which map section it belongs to."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    place_id: str | None = Field(None, pattern=ID_PATTERN, examples=["db-000042"])
+    section: str = Field(pattern=SECTION_PATTERN, examples=["town7-database"])
+    x: float = Field(examples=[12.5])
+    y: float = Field(examples=[-40.25])
+    z: float = 0.0
+    yaw: float = 0.0
+    rig_id: str | None = Field(None, pattern=ID_PATTERN, examples=["synthtown"])
+    timestamp: str | None = Field(None, max_length=64, examples=["2026-12-14T08:30:00Z"])
+    tags: dict[str, str] = Field(default_factory=dict, examples=[{"run": "database"}])
+
+    _finite_numbers = field_validator("x", "y", "z", "yaw")(_finite)
+
+    @field_validator("timestamp")
+    @classmethod
+    def _iso8601(cls, value: str | None) -> str | None:
+        if value is not None:
+            try:
+                datetime.fromisoformat(value)
+            except ValueError as err:
+                raise ValueError("must be an ISO 8601 date-time, e.g. 2026-12-14T08:30:00Z") from err
+        return value
+
+    @field_validator("tags")
+    @classmethod
+    def _small_tags(cls, value: dict[str, str]) -> dict[str, str]:
+        if len(value) > MAX_TAGS:
+            raise ValueError(f"at most {MAX_TAGS} tags")
+        for key, item in value.items():
+            if not 1 <= len(key) <= 64 or len(item) > 256:
+                raise ValueError("tag keys must be 1..64 characters and values at most 256")
+        return value
+
+
+class QueryMeta(BaseModel):
+    """``meta`` of a query: how many places to return, an optional section filter and rig."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    k: int = Field(5, ge=1, le=100)
+    section: str | None = Field(None, pattern=SECTION_PATTERN)
+    rig_id: str | None = Field(None, pattern=ID_PATTERN)
+
+
+class EnrolledPlace(BaseModel):
+    place_id: str = Field(examples=["db-000042"])
+    section: str = Field(examples=["town7-database"])
+    seq: int = Field(examples=[42])
+    status: str = Field(examples=["created"], description="created, unchanged or replaced")
+    lfm: bool = Field(examples=[True], description="whether the rig's calibration was used (PRFusion++)")
+
+
+class EnrollBatchResponse(BaseModel):
+    places: list[EnrolledPlace]
+
+
+class PlaceMetadata(BaseModel):
+    place_id: str = Field(examples=["db-000042"])
+    section: str = Field(examples=["town7-database"])
+    x: float
+    y: float
+    z: float
+    yaw: float
+    rig_id: str | None
+    timestamp: str | None
+    tags: dict[str, str]
+    seq: int
+    created_at: float
+    frame_sha256: str
+
+
+class PlacePage(BaseModel):
+    places: list[PlaceMetadata]
+    next: str | None = Field(None, description="pass as ?after= for the next page; null on the last page")
+
+
+class SectionCount(BaseModel):
+    section: str
+    places: int
+
+
+class SectionList(BaseModel):
+    sections: list[SectionCount]
+
+
+class QueryHit(BaseModel):
+    rank: int = Field(examples=[1])
+    place_id: str = Field(examples=["db-000042"])
+    section: str = Field(examples=["town7-database"])
+    x: float
+    y: float
+    z: float
+    distance: float = Field(examples=[0.41], description="L2 distance between descriptors, ascending")
+
+
+class QueryResponse(BaseModel):
+    results: list[QueryHit]
+    lfm: bool = Field(description="True when the rig calibration fed the model's local fusion (PRFusion++)")
+    rig_id: str | None = Field(None, description="the rig whose calibration was used")
+    timing_ms: dict[str, float] = Field(
+        examples=[{"decode": 3.1, "descriptor": 38.0, "search": 0.4, "total": 42.0}]
+    )
+
+
+class BatchQueryItem(BaseModel):
+    results: list[QueryHit]
+    lfm: bool
+    rig_id: str | None = None
+
+
+class BatchQueryResponse(BaseModel):
+    queries: list[BatchQueryItem]
+    timing_ms: dict[str, float]
+
+
+class DescriptorQuery(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    descriptor: list[float] = Field(min_length=1, max_length=65536, examples=[[0.01, -0.2, 0.05]])
+    k: int = Field(5, ge=1, le=100)
+    section: str | None = Field(None, pattern=SECTION_PATTERN)
+
+    @field_validator("descriptor")
+    @classmethod
+    def _all_finite(cls, value: list[float]) -> list[float]:
+        if not all(math.isfinite(v) for v in value):
+            raise ValueError("descriptor values must be finite")
+        return value
+
+
+class DescriptorResponse(BaseModel):
+    descriptor: list[float]
+    dim: int
+    lfm: bool
+    rig_id: str | None = None
+    checkpoint_sha256: str
+
+
+class IntrinsicsIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    fx: float = Field(gt=0, examples=[159.5])
+    fy: float = Field(gt=0, examples=[159.5])
+    cx: float = Field(examples=[159.5])
+    cy: float = Field(examples=[119.5])
+    width: int = Field(ge=1, le=65536, examples=[320])
+    height: int = Field(ge=1, le=65536, examples=[240])
+
+    _finite_numbers = field_validator("fx", "fy", "cx", "cy")(_finite)
+
+
+class RigIn(BaseModel):
+    """A camera + LiDAR rig: intrinsics and the 4×4 LiDAR → camera transform (row-major)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    intrinsics: IntrinsicsIn
+    T_cam_lidar: list[list[float]] = Field(
+        min_length=4,
+        max_length=4,
+        examples=[[[0, -1, 0, 0], [0, 0, -1, -0.2], [1, 0, 0, -0.3], [0, 0, 0, 1]]],
+    )
+
+
+class RigOut(RigIn):
+    rig_id: str
+
+
+class InfoResponse(BaseModel):
+    model: str = Field(examples=["prfusion++"])
+    descriptor_dim: int = Field(examples=[384])
+    checkpoint_sha256: str
+    uses_calibration: bool
+    index_backend: str | None = Field(examples=["faiss"])
+    index_type: str | None = Field(examples=["flat"])
+    places: int
+    index: dict = Field(description="the store's full info()")
+    limits: dict[str, int]

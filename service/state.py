@@ -1,0 +1,173 @@
+"""What one running service holds: model, inference queue, place store and its thread, rig cache.
+
+The model and the store are loaded once, in a background thread started by the app's lifespan, so
+``/readyz`` can answer 503 while they load. Every store call runs on one dedicated thread: SQLite
+connections stay on the thread that opened them and writes are serialised without extra locking.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Protocol, TypeVar
+
+import numpy as np
+
+from service.auth import KeyRing
+from service.decode import Limits
+from service.inference import InferenceQueue
+from service.metrics import ServiceMetrics
+from service.problems import Problem
+from service.settings import Settings
+
+log = logging.getLogger("prfusion.service")
+T = TypeVar("T")
+
+
+class EmbedderLike(Protocol):
+    variant: str
+    descriptor_dim: int
+    checkpoint_sha256: str
+    uses_calibration: bool
+    max_batch: int
+
+    def embed(self, images, points, calibs) -> np.ndarray: ...
+
+
+EmbedderFactory = Callable[[Settings], EmbedderLike]
+StoreFactory = Callable[[Settings, EmbedderLike], Any]
+StartupHook = Callable[["ServiceState"], None]
+
+
+def default_embedder(settings: Settings) -> EmbedderLike:
+    from model.embedder import Embedder
+
+    return Embedder.load(settings.checkpoint, device=settings.device)
+
+
+def default_store(settings: Settings, embedder: EmbedderLike) -> Any:
+    from index.store import PlaceStore
+
+    return PlaceStore(
+        settings.data_dir, dim=embedder.descriptor_dim, checkpoint_sha256=embedder.checkpoint_sha256
+    )
+
+
+class ServiceState:
+    """Loaded lazily by :meth:`start_loading`; routes reach it through ``request.app.state.service``."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        embedder_factory: EmbedderFactory = default_embedder,
+        store_factory: StoreFactory = default_store,
+        on_ready: StartupHook | None = None,
+    ) -> None:
+        self.settings = settings
+        self.metrics = ServiceMetrics()
+        self.keyring = KeyRing(settings.key_table())
+        self.limits = Limits(
+            max_image_side=settings.max_image_side,
+            min_image_side=settings.min_image_side,
+            max_points=settings.max_points,
+            min_points=settings.min_points,
+        )
+        self._embedder_factory = embedder_factory
+        self._store_factory = store_factory
+        self._on_ready = on_ready
+        self.embedder: EmbedderLike | None = None
+        self.store: Any = None
+        self.inference: InferenceQueue | None = None
+        self.store_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prfusion-store")
+        self.ready = threading.Event()
+        self.load_error: str | None = None
+        self.rigs: dict[str, dict] = {}
+        self._loader: threading.Thread | None = None
+
+    # -- life cycle -------------------------------------------------------------------------------
+
+    def start_loading(self) -> None:
+        self._loader = threading.Thread(target=self._load, name="prfusion-loader", daemon=True)
+        self._loader.start()
+
+    def _load(self) -> None:
+        started = time.perf_counter()
+        try:
+            embedder = self._embedder_factory(self.settings)
+            store = self.store_thread.submit(self._store_factory, self.settings, embedder).result()
+            self.embedder, self.store = embedder, store
+            batch = max(1, min(self.settings.micro_batch_size, int(getattr(embedder, "max_batch", 64) or 64)))
+            self.inference = InferenceQueue(
+                embedder.embed,
+                max_batch=batch,
+                max_wait_ms=self.settings.micro_batch_wait_ms,
+                workers=self.settings.workers,
+                on_batch=self.metrics.observe_batch,
+            )
+            self.inference.start()
+            self.metrics.places.set(self.store_thread.submit(store.count).result())
+            if self._on_ready is not None:
+                self._on_ready(self)
+        except Exception as err:  # stays not-ready; /readyz says why
+            self.load_error = f"{type(err).__name__}: {err}"
+            log.exception("loading model or index failed", extra={"event": "load_failed"})
+            return
+        self.ready.set()
+        self.metrics.ready.set(1)
+        log.info(
+            "ready",
+            extra={
+                "event": "ready",
+                "variant": embedder.variant,
+                "descriptor_dim": embedder.descriptor_dim,
+                "places": int(self.metrics.places._value.get()),
+                "load_s": round(time.perf_counter() - started, 2),
+            },
+        )
+
+    def wait_until_loaded(self, timeout: float | None = None) -> bool:
+        if self._loader is not None:
+            self._loader.join(timeout)
+        return self.ready.is_set()
+
+    def close(self) -> None:
+        if self._loader is not None:
+            self._loader.join(timeout=120)
+        if self.inference is not None:
+            self.inference.stop()
+        if self.store is not None:
+            self.store_thread.submit(self.store.close).result()
+        self.store_thread.shutdown(wait=True)
+
+    # -- access for routes ------------------------------------------------------------------------
+
+    def require_ready(self) -> None:
+        if not self.ready.is_set():
+            why = f" (failed: {self.load_error})" if self.load_error else "; retry shortly"
+            raise Problem(
+                503, "not-ready", f"the model and index are still loading{why}", headers={"Retry-After": "2"}
+            )
+
+    async def in_store(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        """Run ``fn`` on the store thread without blocking the event loop."""
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self.store_thread, lambda: fn(*args, **kwargs))
+
+    async def rig(self, rig_id: str | None) -> dict | None:
+        """The stored rig (cached: this process is the only writer); None when none is stored."""
+        rig_id = rig_id or "default"
+        if rig_id not in self.rigs:
+            stored = await self.in_store(self.store.get_rig, rig_id)
+            if stored is None:
+                return None
+            self.rigs[rig_id] = stored
+        return self.rigs[rig_id]
+
+    async def refresh_places(self) -> int:
+        count = await self.in_store(self.store.count)
+        self.metrics.places.set(count)
+        return count
