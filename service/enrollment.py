@@ -58,7 +58,8 @@ async def enroll(state: ServiceState, inputs: list[EnrollInput], replace: bool =
                 problem.detail = f"frame {i}: {problem.detail}"
             raise
 
-    existing = await state.in_store(lambda: [state.store.get(pid) for pid in place_ids])
+    found = await state.in_store(state.store.get_many, place_ids)
+    existing = [found.get(pid) for pid in place_ids]
     results: list[EnrollResult | None] = [None] * len(inputs)
     for i, (place_id, item, old) in enumerate(zip(place_ids, inputs, existing, strict=True)):
         if old is None:
@@ -80,7 +81,9 @@ async def enroll(state: ServiceState, inputs: list[EnrollInput], replace: bool =
             _record(place_ids[i], inputs[i], choices[i], descriptor)
             for i, descriptor in zip(pending, descriptors, strict=True)
         ]
-        outcomes = await state.in_store(state.store.add, records, replace)
+        outcomes = await state.in_store(
+            state.store.add, records, replace, checkpoint_sha256=state.embedder.checkpoint_sha256
+        )
         for i, outcome in zip(pending, outcomes, strict=True):
             results[i] = EnrollResult(outcome.place, outcome.status, choices[i].lfm)
         await state.refresh_places()

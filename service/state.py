@@ -82,7 +82,7 @@ class ServiceState:
         self.embedder: EmbedderLike | None = None
         self.store: Any = None
         self.inference: InferenceQueue | None = None
-        self.store_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="prfusion-store")
+        self.store_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="prfusion-store")
         self.ready = threading.Event()
         self.load_error: str | None = None
         self.rigs: dict[str, dict] = {}
@@ -98,7 +98,7 @@ class ServiceState:
         started = time.perf_counter()
         try:
             embedder = self._embedder_factory(self.settings)
-            store = self.store_thread.submit(self._store_factory, self.settings, embedder).result()
+            store = self.store_pool.submit(self._store_factory, self.settings, embedder).result()
             self.embedder, self.store = embedder, store
             batch = max(1, min(self.settings.micro_batch_size, int(getattr(embedder, "max_batch", 64) or 64)))
             self.inference = InferenceQueue(
@@ -109,7 +109,7 @@ class ServiceState:
                 on_batch=self.metrics.observe_batch,
             )
             self.inference.start()
-            self.metrics.places.set(self.store_thread.submit(store.count).result())
+            self.metrics.places.set(self.store_pool.submit(store.count).result())
             if self._on_ready is not None:
                 self._on_ready(self)
         except Exception as err:  # stays not-ready; /readyz says why
@@ -140,8 +140,8 @@ class ServiceState:
         if self.inference is not None:
             self.inference.stop()
         if self.store is not None:
-            self.store_thread.submit(self.store.close).result()
-        self.store_thread.shutdown(wait=True)
+            self.store_pool.submit(self.store.close).result()
+        self.store_pool.shutdown(wait=True)
 
     # -- access for routes ------------------------------------------------------------------------
 
@@ -155,7 +155,7 @@ class ServiceState:
     async def in_store(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         """Run ``fn`` on the store thread without blocking the event loop."""
         loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self.store_thread, lambda: fn(*args, **kwargs))
+        return await loop.run_in_executor(self.store_pool, lambda: fn(*args, **kwargs))
 
     async def rig(self, rig_id: str | None) -> dict | None:
         """The stored rig (cached: this process is the only writer); None when none is stored."""

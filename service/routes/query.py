@@ -64,7 +64,7 @@ async def search(
             found = state.store.search(descriptors[rows], max(ks[i] for i in rows), section=section)
             for i, row_hits in zip(rows, found, strict=True):
                 hits[i] = list(row_hits)[: ks[i]]
-        records = {h.place_id: state.store.get(h.place_id) for row in hits for h in row}
+        records = state.store.get_many([h.place_id for row in hits for h in row])
         state.metrics.search_seconds.observe(time.perf_counter() - started)
         out = []
         for row in hits:
