@@ -1,0 +1,293 @@
+"""`prfusion bench index`: add/search throughput and latency of the index layer, flat vs HNSW, one run.
+
+The FAISS part is benched directly (no SQLite inserts of a million rows): random unit descriptors are
+added to ``IndexFlatL2`` and ``IndexHNSWFlat``, then single queries are timed one at a time (p50, p99)
+and batched (queries/s). Recall@1 of HNSW is measured against exact flat search on two query sets:
+
+* ``random``: fresh random unit vectors. In 384 dimensions every database vector is at almost the same
+  distance from such a query (nearest ~1.22, typical ~1.41), so this is the worst case for any ANN
+  method; it is what the issue asks for.
+* ``revisit``: a stored descriptor plus Gaussian noise (``--revisit-noise``, cosine ~0.8 to the stored
+  one), i.e. a vehicle coming back to an enrolled place: the realistic case for place recognition.
+
+The PlaceStore (SQLite + FAISS, batches of 64 as the HTTP batch limit) is benched separately up to
+``--store-max`` places. Flat single-query time is also reported as bytes scanned per second against a
+measured single-thread memory copy bandwidth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import gc
+import json
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import psutil
+from tqdm import tqdm
+
+from index.threads import available_cores, configure_threads
+
+DEFAULT_PLACES = (10_000, 100_000, 1_000_000)
+_CHUNK = 50_000
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--places", type=int, action="append", help="database size (repeatable)")
+    parser.add_argument("--dim", type=int, default=384, help="descriptor dimension")
+    parser.add_argument("--queries", type=int, default=200, help="queries per query set")
+    parser.add_argument("--k", type=int, default=10, help="neighbours per search (latency)")
+    parser.add_argument("--hnsw-m", type=int, default=32)
+    parser.add_argument("--ef-construction", type=int, default=200)
+    parser.add_argument("--ef-search", default="16,32,64,128,256,512,1024,2048", help="comma list to sweep")
+    parser.add_argument("--revisit-noise", type=float, default=0.75, help="noise norm of revisit queries")
+    parser.add_argument("--store-max", type=int, default=100_000, help="bench PlaceStore up to N places")
+    parser.add_argument("--threads", type=int, default=0, help="FAISS threads for builds (0 = all cores)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", action="store_true", help="one JSON object per line on stdout")
+    parser.add_argument("--out", help="also append the JSON lines to this file")
+
+
+def random_unit(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
+    """n random unit vectors (uniform on the sphere), float32, made in chunks to bound temporaries."""
+    out = np.empty((n, dim), dtype=np.float32)
+    for start in range(0, n, _CHUNK):
+        block = rng.standard_normal((min(_CHUNK, n - start), dim), dtype=np.float32)
+        block /= np.linalg.norm(block, axis=1, keepdims=True)
+        out[start : start + len(block)] = block
+    return out
+
+
+def revisit_queries(rng: np.random.Generator, database: np.ndarray, n: int, noise: float) -> np.ndarray:
+    """Stored vectors plus isotropic noise of norm ~``noise``, renormalised."""
+    picks = rng.choice(len(database), size=n, replace=False)
+    noisy = database[picks] + noise * random_unit(rng, n, database.shape[1])
+    return (noisy / np.linalg.norm(noisy, axis=1, keepdims=True)).astype(np.float32)
+
+
+def rss_mb() -> float:
+    return psutil.Process().memory_info().rss / 2**20
+
+
+def percentile_ms(samples: list[float], q: float) -> float:
+    return round(float(np.percentile(samples, q)) * 1000, 4)
+
+
+def time_single_queries(search: Callable[[np.ndarray], object], queries: np.ndarray) -> list[float]:
+    """Seconds per query, one query per call (what a vehicle's request costs)."""
+    search(queries[:1])  # warm caches and lazy init
+    samples = []
+    for row in range(len(queries)):
+        started = time.perf_counter()
+        search(queries[row : row + 1])
+        samples.append(time.perf_counter() - started)
+    return samples
+
+
+def copy_bandwidth_gbs(megabytes: int = 512) -> float:
+    """Single-thread memory bandwidth: bytes read + written per second by a large array copy."""
+    src = np.ones(megabytes * 2**20 // 4, dtype=np.float32)
+    dst = np.empty_like(src)
+    best = float("inf")
+    for _ in range(3):
+        started = time.perf_counter()
+        np.copyto(dst, src)
+        best = min(best, time.perf_counter() - started)
+    return round(2 * src.nbytes / best / 1e9, 2)
+
+
+def bench_faiss(args: argparse.Namespace, places: int, build_threads: int) -> Iterator[dict]:
+    """Flat and HNSW at one size; yields the JSON rows."""
+    import faiss
+
+    rng = np.random.default_rng(args.seed + places)
+    database = random_unit(rng, places, args.dim)
+    query_sets = {
+        "random": random_unit(rng, args.queries, args.dim),
+        "revisit": revisit_queries(rng, database, args.queries, args.revisit_noise),
+    }
+    common = {"places": places, "dim": args.dim, "k": args.k, "machine": machine()}
+
+    faiss.omp_set_num_threads(build_threads)
+    before = rss_mb()
+    started = time.perf_counter()
+    flat = faiss.IndexFlatL2(args.dim)
+    flat.add(database)
+    flat_add_s = time.perf_counter() - started
+    flat_mb = rss_mb() - before
+    flat_index_mb = flat.ntotal * args.dim * 4 / 2**20
+    truth = {name: flat.search(q, 1)[1][:, 0] for name, q in query_sets.items()}
+    started = time.perf_counter()
+    flat.search(query_sets["random"], args.k)
+    flat_batch_s = time.perf_counter() - started
+    faiss.omp_set_num_threads(1)
+    flat_queries = query_sets["random"][: min(args.queries, 100 if places >= 500_000 else args.queries)]
+    samples = time_single_queries(functools.partial(flat.search, k=args.k), flat_queries)
+    scanned = places * args.dim * 4
+    yield {
+        "index": "flat",
+        **common,
+        "add_per_s": round(places / flat_add_s),
+        "search_ms_p50": percentile_ms(samples, 50),
+        "search_ms_p99": percentile_ms(samples, 99),
+        "search_qps_batched": round(args.queries / flat_batch_s, 1),
+        "recall_at_1": 1.0,
+        "memory_mb": round(flat_mb, 1),
+        "index_mb": round(flat_index_mb, 1),
+        "bytes_scanned_per_query": scanned,
+        "scan_gb_per_s": round(scanned / float(np.median(samples)) / 1e9, 2),
+        "threads_single_query": 1,
+    }
+    del flat
+    gc.collect()
+
+    faiss.omp_set_num_threads(build_threads)
+    before = rss_mb()
+    hnsw = faiss.IndexHNSWFlat(args.dim, args.hnsw_m)
+    hnsw.hnsw.efConstruction = args.ef_construction
+    started = time.perf_counter()
+    for start in tqdm(range(0, places, _CHUNK), desc=f"hnsw build {places}", unit="chunk", file=sys.stderr):
+        hnsw.add(database[start : start + _CHUNK])
+    hnsw_add_s = time.perf_counter() - started
+    hnsw_mb = rss_mb() - before
+    graph = hnsw.hnsw
+    hnsw_index_mb = (places * args.dim * 4 + graph.neighbors.size() * 4 + graph.offsets.size() * 8) / 2**20
+    for ef in [int(v) for v in args.ef_search.split(",")]:
+        hnsw.hnsw.efSearch = max(ef, args.k)
+        for name, queries in query_sets.items():
+            faiss.omp_set_num_threads(build_threads)
+            started = time.perf_counter()
+            _, found = hnsw.search(queries, 1)
+            batch_s = time.perf_counter() - started
+            faiss.omp_set_num_threads(1)
+            samples = time_single_queries(functools.partial(hnsw.search, k=args.k), queries)
+            yield {
+                "index": "hnsw",
+                **common,
+                "add_per_s": round(places / hnsw_add_s),
+                "search_ms_p50": percentile_ms(samples, 50),
+                "search_ms_p99": percentile_ms(samples, 99),
+                "search_qps_batched": round(len(queries) / batch_s, 1),
+                "recall_at_1": round(float(np.mean(found[:, 0] == truth[name])), 4),
+                "memory_mb": round(hnsw_mb, 1),
+                "index_mb": round(hnsw_index_mb, 1),
+                "queries": name,
+                "hnsw_m": args.hnsw_m,
+                "ef_construction": args.ef_construction,
+                "ef_search": hnsw.hnsw.efSearch,
+                "build_s": round(hnsw_add_s, 1),
+                "threads_single_query": 1,
+            }
+    del hnsw, database
+    gc.collect()
+
+
+def bench_store(args: argparse.Namespace, places: int) -> dict:
+    """PlaceStore end to end: SQLite commits (WAL, synchronous=FULL) + FAISS flat, batches of 64."""
+    import faiss
+
+    from index.store import PlaceStore
+    from index.types import PlaceRecord
+
+    rng = np.random.default_rng(args.seed)
+    database = random_unit(rng, places, args.dim)
+    queries = revisit_queries(rng, database, args.queries, args.revisit_noise)
+    with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as data_dir:
+        store = PlaceStore(data_dir, args.dim, "bench", flat_max=places, snapshot_every=0)
+        batch = 64
+        started = time.perf_counter()
+        for start in tqdm(range(0, places, batch), desc=f"store add {places}", unit="batch", file=sys.stderr):
+            records = [
+                PlaceRecord(f"p{i:08d}", f"s{i // 1000}", float(i), 0.0, database[i], f"frame{i}")
+                for i in range(start, min(start + batch, places))
+            ]
+            store.add(records)
+        add_s = time.perf_counter() - started
+        faiss.omp_set_num_threads(1)  # the service setting (index/threads.py)
+        samples = time_single_queries(lambda q: store.search(q, args.k), queries)
+        section_samples = time_single_queries(lambda q: store.search(q, args.k, section="s0"), queries)
+        started = time.perf_counter()
+        snap = store.snapshot()
+        snapshot_s = time.perf_counter() - started
+        store.close()
+        started = time.perf_counter()
+        PlaceStore(data_dir, args.dim, "bench", flat_max=places, snapshot_every=0).close()
+        reopen_s = time.perf_counter() - started
+    return {
+        "index": "store-flat",
+        "places": places,
+        "dim": args.dim,
+        "k": args.k,
+        "add_per_s": round(places / add_s),
+        "add_batch": batch,
+        "search_ms_p50": percentile_ms(samples, 50),
+        "search_ms_p99": percentile_ms(samples, 99),
+        "section_search_ms_p50": percentile_ms(section_samples, 50),
+        "recall_at_1": 1.0,
+        "memory_mb": None,
+        "threads_single_query": 1,
+        "snapshot_s": round(snapshot_s, 3),
+        "snapshot_bytes": snap["bytes"],
+        "reopen_from_snapshot_s": round(reopen_s, 3),
+        "sqlite": "WAL, synchronous=FULL",
+        "machine": machine(),
+    }
+
+
+def machine() -> str:
+    return f"{available_cores()}-core CPU, no GPU"
+
+
+def main(args: argparse.Namespace) -> int:
+    build_threads = args.threads or available_cores()
+    configure_threads(torch_threads=None, faiss_threads=build_threads)
+    sizes = args.places or list(DEFAULT_PLACES)
+    out = open(args.out, "a") if args.out else None  # noqa: SIM115 - closed below
+
+    def emit(row: dict) -> None:
+        line = json.dumps(row)
+        if args.json:
+            print(line, flush=True)
+        else:
+            extra = f" queries={row['queries']} ef={row['ef_search']}" if "ef_search" in row else ""
+            print(
+                f"{row['index']:>10} N={row['places']:>8}{extra}: add {row['add_per_s']}/s, "
+                f"search p50 {row['search_ms_p50']} ms p99 {row['search_ms_p99']} ms, "
+                f"recall@1 {row['recall_at_1']}, memory {row['memory_mb']} MB",
+                flush=True,
+            )
+        if out is not None:
+            out.write(line + "\n")
+            out.flush()
+
+    try:
+        emit(
+            {
+                "index": "memory-bandwidth",
+                "places": 0,
+                "dim": args.dim,
+                "copy_gb_per_s_1thread": copy_bandwidth_gbs(),
+                "add_per_s": None,
+                "search_ms_p50": None,
+                "search_ms_p99": None,
+                "recall_at_1": None,
+                "memory_mb": None,
+                "machine": machine(),
+            }
+        )
+        for places in sizes:
+            if places <= args.store_max:
+                emit(bench_store(args, places))
+                configure_threads(torch_threads=None, faiss_threads=build_threads)
+            for row in bench_faiss(args, places, build_threads):
+                emit(row)
+    finally:
+        if out is not None:
+            out.close()
+    summary = f"bench index: sizes {sizes}, dim {args.dim}, {args.queries} queries per set, {machine()}"
+    print(summary, file=sys.stderr)
+    return 0
