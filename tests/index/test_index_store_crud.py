@@ -69,6 +69,8 @@ def test_replace_gives_new_seq_and_new_descriptor(store, records, vectors):
     assert store.count() == 2
     (hit,) = store.search(new_vector[None], k=1)[0]
     assert hit.place_id == "p0000" and hit.seq == 3 and hit.distance == pytest.approx(0.0, abs=1e-5)
+    old_hits = store.search(records(1)[0].descriptor[None], k=2)[0]
+    assert [h.seq for h in old_hits] == [2, 3]  # the replaced vector (seq 1) is gone from the index
 
 
 def test_duplicate_ids_in_batch_refused(store, records):
