@@ -226,13 +226,13 @@ def test_batch_part_counts_and_size(http, live):
     files = [("image", ("i.png", image)), ("points", ("p.bin", points))]
     before = place_count(live)
     response = http.post(
-        "/v1/places/batch", headers=auth("operator"), files=files + [("image", ("j.png", image))]
+        "/v1/places/batch", headers=auth("operator"), files=[*files, ("image", ("j.png", image))]
     )
     _assert_problem(response, 422, "meta")
     response = http.post(
         "/v1/places/batch",
         headers=auth("operator"),
-        files=files + [("meta", (None, "{}")), ("meta", (None, "{}"))],
+        files=[*files, ("meta", (None, "{}")), ("meta", (None, "{}"))],
     )
     _assert_problem(response, 422, "one image, points and meta part per frame")
     assert place_count(live) == before
