@@ -1,18 +1,188 @@
-"""Writing datasets in the SynthTown layout, and (below) rendering SynthTown runs into it."""
+"""Render SynthTown datasets — to disk in the DESIGN §4 layout, or lazily in memory for training.
+
+Every random choice is seeded from (town seed, run name, frame index), so a frame's bytes do not
+depend on thread scheduling or on which other runs are rendered: the same seed gives identical files.
+"""
 
 from __future__ import annotations
 
+import shutil
+import time
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
-from synth.frame import Dataset, Run
-from synth.layout import write_calib, write_frame, write_manifest, write_poses
+from synth.frame import CONDITIONS, Dataset, Run
+from synth.layout import IMAGES_DIR, POINTS_DIR, write_calib, write_frame, write_manifest, write_poses
+from synth.rig import SYNTHTOWN_CALIBRATION
+from synth.runs import FRAME_SPACING_M, Route, RunPlan, plan_runs
+from synth.town import Town, plan_route, rng_for
 
-__all__ = ["write_dataset", "write_frame", "write_run"]
+__all__ = [
+    "GENERATOR_VERSION",
+    "SynthTown",
+    "generate",
+    "render_dataset",
+    "synthtown_dataset",
+    "write_dataset",
+    "write_frame",
+    "write_run",
+]
+
+GENERATOR_VERSION = "synthtown-1"
+DEFAULT_FRAMES = 120
 
 
-def write_run(directory: Path, run: Run, progress: bool = False) -> None:
+def grid_for(route_length_m: float) -> int:
+    """Road-grid size so the route rarely has to drive a road twice (5×5 ≈ 3.4 km of road)."""
+    return max(5, int(np.ceil(5 * np.sqrt(route_length_m / 1500.0))))
+
+
+@dataclass
+class SynthTown:
+    """A planned benchmark: the town, the route and the drives; renders frames on demand."""
+
+    seed: int
+    town: Town
+    route: Route
+    runs: list[RunPlan]
+
+    @classmethod
+    def plan(
+        cls, seed: int, frames: int = DEFAULT_FRAMES, conditions: tuple[str, ...] = CONDITIONS
+    ) -> SynthTown:
+        if frames < 1:
+            raise ValueError(f"--frames must be at least 1, got {frames}")
+        unknown = [c for c in conditions if c not in CONDITIONS]
+        if unknown:
+            raise ValueError(f"unknown condition(s) {unknown}; choose from {', '.join(CONDITIONS)}")
+        length = frames * FRAME_SPACING_M + 10.0
+        town = Town.from_seed(seed, grid=grid_for(length))
+        route = Route(plan_route(town.roads, length, rng_for(seed, "route")))
+        return cls(seed, town, route, plan_runs(seed, route, frames, tuple(conditions)))
+
+    def renderer(self, run: RunPlan, nthreads: int = 0):
+        """The ray-casting scene of one drive (its season's foliage, its parked cars)."""
+        from synth.render import Renderer  # open3d is imported only when rendering
+
+        mesh = self.town.scene_mesh(run.condition.season, drive_seed=run.name)
+        return Renderer(mesh, self.town.lamps, SYNTHTOWN_CALIBRATION, nthreads=nthreads)
+
+    def render_frame(self, renderer, run: RunPlan, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Image (H×W×3 uint8 RGB) and scan (N×4 float32) of frame ``i`` of ``run``."""
+        pose = run.poses[i]
+        image = renderer.camera_image(pose, run.condition, rng_for(self.seed, run.name, i, "camera"))
+        points = renderer.lidar_scan(pose, run.condition, rng_for(self.seed, run.name, i, "lidar"))
+        return image, points
+
+    def manifest_runs(self) -> list[dict]:
+        return [
+            {
+                "name": r.name,
+                "condition": r.condition.name,
+                "role": r.role,
+                "season": r.condition.season,
+                "frames": len(r.poses),
+            }
+            for r in self.runs
+        ]
+
+
+class _LazyRunLoader:
+    """Renders frames of one run on first use; the scene is built once per run."""
+
+    def __init__(self, synth: SynthTown, run: RunPlan):
+        self.synth, self.run, self._renderer = synth, run, None
+
+    def __call__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._renderer is None:
+            self._renderer = self.synth.renderer(self.run)
+        return self.synth.render_frame(self._renderer, self.run, i)
+
+
+def synthtown_dataset(
+    seed: int, frames: int = DEFAULT_FRAMES, conditions: tuple[str, ...] = CONDITIONS
+) -> Dataset:
+    """A SynthTown benchmark as an in-memory `Dataset` whose frames are rendered when indexed
+    (what `read_synthtown` would return for the same seed, without touching the disk)."""
+    synth = SynthTown.plan(seed, frames, conditions)
+    runs = [
+        Run(
+            name=r.name,
+            condition=r.condition.name,
+            role=r.role,
+            poses=r.poses,
+            timestamps=r.timestamps,
+            loader=_LazyRunLoader(synth, r),
+            calib=SYNTHTOWN_CALIBRATION,
+        )
+        for r in synth.runs
+    ]
+    meta = {"town_seed": seed, "generator": GENERATOR_VERSION}
+    return Dataset(name=f"synthtown-{seed}", runs=runs, calib=SYNTHTOWN_CALIBRATION, meta=meta)
+
+
+def render_dataset(
+    seed: int, frames: int = DEFAULT_FRAMES, conditions: tuple[str, ...] = CONDITIONS
+) -> Iterator[tuple[RunPlan, int, np.ndarray, np.ndarray]]:
+    """Yield ``(run, frame index, image, points)`` for every frame, run by run."""
+    synth = SynthTown.plan(seed, frames, conditions)
+    for run in synth.runs:
+        renderer = synth.renderer(run)
+        for i in range(len(run.poses)):
+            yield (run, i, *synth.render_frame(renderer, run, i))
+
+
+def generate(
+    seed: int,
+    out: str | Path,
+    frames: int = DEFAULT_FRAMES,
+    conditions: tuple[str, ...] = CONDITIONS,
+    workers: int = 2,
+    progress: bool = True,
+) -> dict:
+    """Render the benchmark for ``seed`` into ``out``; returns a summary (frames, seconds, frames/s)."""
+    start = time.perf_counter()
+    out = Path(out)
+    synth = SynthTown.plan(seed, frames, conditions)
+    total = sum(len(r.poses) for r in synth.runs)
+    bar = tqdm(total=total, desc=f"synthtown seed {seed}", unit="frame", disable=not progress)
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        for run in synth.runs:
+            run_dir = out / run.name
+            for sub in (IMAGES_DIR, POINTS_DIR):  # stale frames of an earlier, longer render
+                shutil.rmtree(run_dir / sub, ignore_errors=True)
+            renderer = synth.renderer(run)
+
+            def one(i: int, run: RunPlan = run, renderer=renderer, run_dir: Path = run_dir) -> int:
+                image, points = synth.render_frame(renderer, run, i)
+                write_frame(run_dir, i, image, points)
+                return len(points)
+
+            for _ in pool.map(one, range(len(run.poses))):
+                bar.update(1)
+            write_poses(run_dir, run.poses, run.timestamps)
+    bar.close()
+    write_calib(out, SYNTHTOWN_CALIBRATION)
+    extra = {
+        "generator": GENERATOR_VERSION,
+        "frames": frames,
+        "frame_spacing_m": FRAME_SPACING_M,
+        "route_length_m": round(synth.route.length, 1),
+    }
+    write_manifest(out, seed, synth.manifest_runs(), 25, extra)
+    seconds = time.perf_counter() - start
+    return {"frames": total, "runs": len(synth.runs), "seconds": seconds, "frames_per_s": total / seconds}
+
+
+# --- writing any dataset in the SynthTown layout --------------------------------------------------
+
+
+def write_run(directory: str | Path, run: Run, progress: bool = False) -> None:
     """Write every frame of ``run`` plus its poses.csv under ``directory/run.name``."""
     run_dir = Path(directory) / run.name
     write_poses(run_dir, run.poses, run.timestamps)

@@ -1,0 +1,58 @@
+"""`prfusion synth`: render a SynthTown benchmark (database run + one query run per condition) to disk."""
+
+from __future__ import annotations
+
+import argparse
+
+from synth.frame import CONDITIONS
+from synth.generate import DEFAULT_FRAMES, generate
+
+
+def _conditions(text: str) -> tuple[str, ...]:
+    names = tuple(c.strip() for c in text.split(",") if c.strip())
+    unknown = [c for c in names if c not in CONDITIONS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown condition(s) {unknown}; choose from {','.join(CONDITIONS)}"
+        )
+    return names
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError("must be at least 1")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--seed", type=int, required=True, help="town seed (evaluation and training towns differ)"
+    )
+    parser.add_argument("--out", required=True, help="output directory (DESIGN section 4 layout)")
+    parser.add_argument(
+        "--frames",
+        type=_positive,
+        default=DEFAULT_FRAMES,
+        help=f"frames of the database run, 2.5 m apart; each query run has as many "
+        f"(default {DEFAULT_FRAMES})",
+    )
+    parser.add_argument(
+        "--conditions",
+        type=_conditions,
+        default=CONDITIONS,
+        help=f"query conditions, comma-separated (default: all of {','.join(CONDITIONS)})",
+    )
+    parser.add_argument("--workers", type=_positive, default=2, help="render threads (default 2)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def main(args: argparse.Namespace) -> int:
+    summary = generate(
+        args.seed, args.out, args.frames, args.conditions, args.workers, progress=not args.quiet
+    )
+    print(
+        f"synthtown seed {args.seed}: {summary['frames']} frames in {summary['runs']} runs -> {args.out} "
+        f"in {summary['seconds']:.1f} s ({summary['frames_per_s']:.1f} frames/s)"
+    )
+    return 0
