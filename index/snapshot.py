@@ -8,9 +8,9 @@ Layout (little-endian)::
     MAGIC (8 bytes) | format version u32 | header length u32 | payload length u64
     | sha256(header_json || payload) (32 bytes) | header_json (UTF-8) | payload
 
-``header_json`` holds dim, checkpoint sha256, last seq, index type and parameters. The checksum covers
-the header as well as the payload, so a flipped digit in ``last_seq`` is caught as surely as a
-damaged index.
+``header_json`` holds dim, checkpoint sha256, the store's id, last seq, index type and parameters.
+The checksum covers the header as well as the payload, so a flipped digit in ``last_seq`` is caught
+as surely as a damaged index.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ class SnapshotHeader:
 
     dim: int
     checkpoint_sha256: str
+    store_id: str  # random id of the SQLite database the snapshot was made from
     last_seq: int
     index_type: str
     params: dict[str, Any]

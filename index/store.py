@@ -29,6 +29,7 @@ import queue
 import sqlite3
 import threading
 import time
+import uuid
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -177,6 +178,7 @@ class PlaceStore:
                         "dim": self.dim,
                         "checkpoint_sha256": self.checkpoint_sha256,
                         "last_seq": 0,
+                        "store_id": uuid.uuid4().hex,
                         "created_at": time.time(),
                     },
                 )
@@ -202,6 +204,7 @@ class PlaceStore:
                 f"runs checkpoint {running}…; descriptors of different checkpoints are not comparable: "
                 "re-embed the places into a new data directory"
             )
+        self.store_id = meta["store_id"]
         return int(meta["last_seq"])
 
     def _load_index(self) -> PlaceIndex:
@@ -237,6 +240,8 @@ class PlaceStore:
                 f"snapshot was written for dim {header.dim} / checkpoint {header.checkpoint_sha256[:12]}…, "
                 f"not this store's dim {self.dim} / checkpoint {self.checkpoint_sha256[:12]}…"
             )
+        if header.store_id != self.store_id:
+            raise SnapshotError(f"snapshot belongs to another store (id {header.store_id[:8]}…)")
         if header.last_seq > self._last_seq:
             raise SnapshotError(f"snapshot seq {header.last_seq} is ahead of the database ({self._last_seq})")
         try:
@@ -250,6 +255,7 @@ class PlaceStore:
         missing = covered.keys() - stored
         if missing:
             raise SnapshotError(f"snapshot lacks {len(missing)} places that SQLite holds at or below its seq")
+        self._spot_check(index, sorted(covered))
         index.attach_labels(covered)
         stale = sorted(stored - covered.keys())
         index.forget(stale)
@@ -263,6 +269,22 @@ class PlaceStore:
             len(stale),
         )
         return index
+
+    def _spot_check(self, index: PlaceIndex, seqs: list[int], samples: int = 64) -> None:
+        """Compare a spread of the snapshot's vectors with SQLite: catches a stale or swapped snapshot."""
+        if not seqs:
+            return
+        picks = sorted({seqs[i] for i in np.linspace(0, len(seqs) - 1, min(samples, len(seqs))).astype(int)})
+        marks = ", ".join("?" * len(picks))
+        with self._read_conn() as conn:
+            rows = conn.execute(
+                f"SELECT seq, descriptor FROM places WHERE seq IN ({marks})", picks
+            ).fetchall()
+        expected = {seq: db.blob_to_descriptor(blob, self.dim) for seq, blob in rows}
+        got = index.vectors_of(np.asarray(picks, dtype=np.int64))
+        for seq, vector in zip(picks, got, strict=True):
+            if not np.array_equal(vector, expected[seq]):
+                raise SnapshotError(f"snapshot descriptor of seq {seq} differs from SQLite (stale snapshot)")
 
     def _replay(self, index: PlaceIndex, after_seq: int) -> int:
         """Add every row with seq > after_seq to ``index``; returns how many."""
@@ -650,6 +672,7 @@ class PlaceStore:
         header = SnapshotHeader(
             dim=self.dim,
             checkpoint_sha256=self.checkpoint_sha256,
+            store_id=self.store_id,
             last_seq=self._last_seq,
             index_type=index.index_type,
             params=index.params(),
