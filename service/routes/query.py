@@ -187,8 +187,11 @@ async def query_descriptor(
     body: DescriptorQuery, state: ServiceState = Depends(ready_service)
 ) -> QueryResponse:
     started = time.perf_counter()
-    descriptor = np.asarray(body.descriptor, dtype=np.float32)[None, :]
+    with np.errstate(over="ignore"):
+        descriptor = np.asarray(body.descriptor, dtype=np.float32)[None, :]
     _check_dim(state, descriptor)
+    if not np.isfinite(descriptor).all():
+        raise Problem(422, "invalid-descriptor", "descriptor values must fit in float32 (|v| < 3.4e38)")
     [results] = await search(state, descriptor, [body.k], [body.section])
     done = time.perf_counter()
     return QueryResponse(

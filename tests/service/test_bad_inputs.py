@@ -204,6 +204,8 @@ def test_descriptor_of_wrong_dimension(http):
     _assert_problem(response, 422, "96")
     response = http.post("/v1/query/descriptor", headers=auth("reader"), content=b'{"descriptor": [NaN]}')
     assert response.status_code == 422
+    response = http.post("/v1/query/descriptor", headers=auth("reader"), json={"descriptor": [1e300] * 96})
+    _assert_problem(response, 422, "float32")
 
 
 def test_bad_frame_in_a_batch_stores_nothing(http, live):
