@@ -57,12 +57,12 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "metric": "ode",
         "activation": "relu",
         "solver": "rk4",
-        "steps": 2,
+        "steps": 1,
     },
     "gfm_tokens_2d": 16,
     "gfm_tokens_3d": 16,
     "lfm_window": [1, 1],
-    "diffusion": {"k": 25, "solver": "rk4", "steps": 2, "key_dim": 64},
+    "diffusion": {"k": 25, "solver": "rk4", "steps": 1, "key_dim": 32},
 }
 
 _HEADS = ("fusion", "late", "image", "points")

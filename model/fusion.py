@@ -118,14 +118,16 @@ class LocalFusion(nn.Module):
         starts = torch.cumsum(counts, 0) - counts
         slots = keys * per_window + (torch.arange(len(keys), device=keys.device) - starts[keys])
 
-        x2 = self.norm_2d(f2d)
-        x3 = self.norm_3d(f3d).reshape(b * n, c)
-        points_in = x3.new_zeros(b * self.n_windows * per_window, c)
+        att = self.attention
+        x2 = att.project(self.norm_2d(f2d))  # B×hw×3c, each token projected once
+        x3 = att.project(self.norm_3d(f3d)).reshape(b * n, -1)
+        width = x3.shape[-1]
+        points_in = x3.new_zeros(b * self.n_windows * per_window, width)
         points_in[slots] = x3[flat_pos]
         points_mask = torch.zeros(b * self.n_windows * per_window, dtype=torch.bool, device=f3d.device)
         points_mask[slots] = True
-        pixels_in = x2[:, self.pixel_index.reshape(-1)].view(b, self.n_windows, p, c)
-        tokens = torch.cat([pixels_in, points_in.view(b, self.n_windows, per_window, c)], dim=2)
+        pixels_in = x2[:, self.pixel_index.reshape(-1)].view(b, self.n_windows, p, width)
+        tokens = torch.cat([pixels_in, points_in.view(b, self.n_windows, per_window, width)], dim=2)
         mask = torch.cat(
             [
                 self.pixel_valid[None].expand(b, -1, -1),
@@ -133,15 +135,17 @@ class LocalFusion(nn.Module):
             ],
             dim=2,
         )
-        out = self.attention(tokens, mask)
+        out = att.attend(tokens, mask)
 
         valid = self.pixel_valid.reshape(-1)
-        delta_2d = torch.zeros_like(f2d)
-        delta_2d[:, self.pixel_index.reshape(-1)[valid]] = out[:, :, :p].reshape(b, -1, c)[:, valid]
-        delta_3d = f3d.new_zeros(b * n, c)
-        delta_3d[flat_pos] = out[:, :, p:].reshape(-1, c)[slots]
+        mixed_2d = torch.zeros_like(f2d)
+        mixed_2d[:, self.pixel_index.reshape(-1)[valid]] = out[:, :, :p].reshape(b, -1, c)[:, valid]
+        mixed_3d = f3d.new_zeros(b * n, c)
+        mixed_3d[flat_pos] = out[:, :, p:].reshape(-1, c)[slots]
+        delta_2d = att.out(mixed_2d)
+        delta_3d = att.out(mixed_3d).view(b, n, c) * seen.unsqueeze(-1)
         new_2d = self.mlp_2d(f2d + delta_2d)
-        new_3d = self.mlp_3d(f3d + delta_3d.view(b, n, c)) * mask3d.unsqueeze(-1)
+        new_3d = self.mlp_3d(f3d + delta_3d) * mask3d.unsqueeze(-1)
         keep = has_calib[:, None, None]
         return torch.where(keep, new_2d, f2d), torch.where(keep, new_3d, f3d)
 
@@ -159,15 +163,29 @@ class NeuralDiffusion(nn.Module):
         self.w_y = nn.Linear(channels, key_dim, bias=False)
         self.w_x = nn.Linear(channels, channels, bias=False)
 
-    def adjacency(self, x: torch.Tensor) -> torch.Tensor:
-        """Dense B×L×L row-stochastic matrix that is non-zero on each row's top-K similarities."""
+    def neighbours(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A in sparse form: each row's top-K neighbour indices (B×L×K) and softmax weights."""
         y = self.w_y(x)
         sim = torch.einsum("bid,bjd->bij", y, y) / self.key_dim**0.5
         top = sim.topk(min(self.k, sim.shape[-1]), dim=-1)
-        return torch.zeros_like(sim).scatter_(-1, top.indices, torch.softmax(top.values, dim=-1))
+        return top.indices, torch.softmax(top.values, dim=-1)
+
+    def adjacency(self, x: torch.Tensor) -> torch.Tensor:
+        """Dense B×L×L row-stochastic A (for inspection and tests; ``dynamics`` stays sparse)."""
+        idx, weights = self.neighbours(x)
+        return torch.zeros(*x.shape[:2], x.shape[1], dtype=x.dtype, device=x.device).scatter_(
+            -1, idx, weights
+        )
+
+    def diffuse(self, x: torch.Tensor) -> torch.Tensor:
+        """A X without forming A: a weighted sum over each token's K neighbours."""
+        idx, weights = self.neighbours(x)
+        b, length, k = idx.shape
+        gathered = torch.gather(x, 1, idx.reshape(b, length * k, 1).expand(-1, -1, x.shape[-1]))
+        return torch.einsum("blk,blkc->blc", weights, gathered.view(b, length, k, -1))
 
     def dynamics(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        return self.w_x(torch.bmm(self.adjacency(x), x) - x)
+        return self.w_x(self.diffuse(x) - x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         t = torch.tensor([0.0, 1.0], dtype=x.dtype, device=x.device)

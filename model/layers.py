@@ -98,7 +98,11 @@ class ManifoldMetric(nn.Module):
 
 
 class MetricAttention(nn.Module):
-    """Multi-head manifold metric attention over groups of tokens (…×L×c) with a key mask (…×L)."""
+    """Multi-head manifold metric attention over groups of tokens (…×L×c) with a key mask (…×L).
+
+    Everything per token (q ⊙ G, k, v, output projection) is split from the grouped part
+    (``attend``) so that windowed callers project each token once, before padding into windows.
+    """
 
     def __init__(self, channels: int, heads: int, metric: ManifoldMetric):
         super().__init__()
@@ -110,22 +114,29 @@ class MetricAttention(nn.Module):
         self.out = nn.Linear(channels, channels)
         self.metric = metric
 
-    def attention_weights(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """a_ij per head: …×heads×L×L."""
-        shape = (*x.shape[:-1], self.heads, self.head_dim)
-        q = self.q(x).view(shape)
-        k = self.k(x).view(shape)
-        g = self.metric(x).view(shape)
-        scores = torch.einsum("...ihd,...jhd->...hij", q * g, k) / math.sqrt(self.head_dim)
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """Per-token [q ⊙ G | k | v], …×3c."""
+        return torch.cat([self.q(x) * self.metric(x), self.k(x), self.v(x)], dim=-1)
+
+    def attention_weights(self, projected: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """a_ij per head (…×heads×L×L) from projected tokens."""
+        qg, k, _ = projected.chunk(3, dim=-1)
+        shape = (*qg.shape[:-1], self.heads, self.head_dim)
+        scores = torch.einsum("...ihd,...jhd->...hij", qg.reshape(shape), k.reshape(shape))
+        scores = scores / math.sqrt(self.head_dim)
         if mask is not None:
             scores = scores.masked_fill(~mask[..., None, None, :], float("-inf"))
         return torch.softmax(scores, dim=-1)
 
+    def attend(self, projected: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Mixed values (…×L×c), before the output projection."""
+        weights = self.attention_weights(projected, mask)
+        v = projected.chunk(3, dim=-1)[2]
+        v = v.reshape(*v.shape[:-1], self.heads, self.head_dim)
+        return torch.einsum("...hij,...jhd->...ihd", weights, v).reshape(*v.shape[:-2], -1)
+
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        weights = self.attention_weights(x, mask)
-        v = self.v(x).view(*x.shape[:-1], self.heads, self.head_dim)
-        mixed = torch.einsum("...hij,...jhd->...ihd", weights, v).reshape(x.shape)
-        return self.out(mixed)
+        return self.out(self.attend(self.project(x), mask))
 
 
 def build_attention(channels: int, cfg: dict) -> MetricAttention:

@@ -97,10 +97,25 @@ def canonical_order(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     return np.lexsort(keys)
 
 
+_BITS = 15  # bits per voxel coordinate in a packed key: ±16384 cells (±1.6 km even at 0.1 m voxels)
+_OFFSET = 1 << (_BITS - 1)
+
+
 def _group(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unique rows (lexicographic), inverse index, and counts."""
-    unique, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    return unique, inverse.reshape(-1), counts
+    """Unique rows in lexicographic order, inverse index, and counts.
+
+    Rows of small non-negative-after-offset integers are packed into one int64 so that np.unique
+    runs on a 1-D array (several times faster than ``axis=0``); packing preserves lexicographic order.
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    packed = np.zeros(len(keys), dtype=np.int64)
+    for col in range(keys.shape[1]):
+        shifted = keys[:, col] + (_OFFSET if col >= keys.shape[1] - 3 else 0)
+        if shifted.min(initial=0) < 0 or shifted.max(initial=0) >= (1 << _BITS):
+            raise ValueError("voxel coordinates out of range; is max_range_m / voxel_size_m too large?")
+        packed = (packed << _BITS) | shifted
+    _, first, inverse, counts = np.unique(packed, return_index=True, return_inverse=True, return_counts=True)
+    return keys[first], inverse.reshape(-1), counts
 
 
 def _segment_mean(values: np.ndarray, index: np.ndarray, n: int, counts: np.ndarray) -> np.ndarray:

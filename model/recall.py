@@ -1,0 +1,38 @@
+"""Recall of query runs against a database run (PointNetVLAD / MinkLoc++ protocol), in-process.
+
+Used for the per-epoch validation recall and for the offline variant table in docs/MODEL.md; the
+HTTP evaluation harness (evaluation/) measures the served model with the same definitions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def recall_at_n(
+    db_desc: np.ndarray,
+    db_xy: np.ndarray,
+    q_desc: np.ndarray,
+    q_xy: np.ndarray,
+    threshold_m: float = 25.0,
+    max_n: int = 25,
+) -> tuple[np.ndarray, int]:
+    """Recall@1..max_n (percent) over queries that have a database frame within ``threshold_m``,
+    and how many such queries there were."""
+    place = np.linalg.norm(q_xy[:, None, :2] - db_xy[None, :, :2], axis=-1)
+    has_positive = (place <= threshold_m).any(axis=1)
+    if not has_positive.any():
+        return np.full(max_n, np.nan), 0
+    d = np.linalg.norm(q_desc[:, None, :] - db_desc[None, :, :], axis=-1)
+    n = min(max_n, len(db_desc))
+    ranked = np.argsort(d, axis=1, kind="stable")[:, :n]
+    hit = np.take_along_axis(place, ranked, axis=1) <= threshold_m
+    first_hit = np.where(hit.any(axis=1), hit.argmax(axis=1), max_n)
+    valid = first_hit[has_positive]
+    curve = np.array([(valid < k).mean() * 100.0 for k in range(1, max_n + 1)])
+    return curve, int(has_positive.sum())
+
+
+def one_percent_n(db_size: int) -> int:
+    """N for Recall@1%: max(round(|db| / 100), 1)."""
+    return max(round(db_size / 100), 1)

@@ -1,0 +1,249 @@
+"""`prfusion train --config CONFIG --out CHECKPOINT [--resume]`: train a descriptor variant.
+
+Data: SynthTown training towns (seeds disjoint from the validation and evaluation towns, all
+recorded in the checkpoint), rendered once into var/cache. Each step draws anchor/positive pairs
+from one town across its runs (database + query conditions), augments them, and minimises the
+batch-hard triplet loss. After every epoch: R@1 (25 m) of the validation town's query runs
+against its database run, and two files: CHECKPOINT (weights, config, provenance; what ships)
+and var/train/<name>.resume.pt (optimizer state too; what --resume reads).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from model.augment import augment_image, augment_points
+from model.batch import collate
+from model.checkpoint import save_checkpoint
+from model.config import load_config, uses_calibration
+from model.data import REPO_ROOT, PairSampler, TownFrames, ensure_town
+from model.losses import batch_hard_triplet_loss
+from model.network import PlaceNet
+from model.preprocess import PreprocessConfig, prepare_frame
+from model.recall import recall_at_n
+from synth.readers.synthtown import read_synthtown
+
+TRAIN_DEFAULTS = {
+    "train_seeds": [1001, 1002, 1003],
+    "val_seed": 2001,
+    "eval_seeds": [3001],  # recorded so nobody trains on them; never loaded here
+    "frames": 80,
+    "epochs": 6,
+    "steps_per_epoch": 60,
+    "pairs": 8,
+    "lr": 1e-3,
+    "weight_decay": 1e-4,
+    "margin": 0.2,
+    "positive_m": 10.0,
+    "negative_m": 50.0,
+    "calib_dropout": 0.1,
+    "seed": 0,
+}
+
+
+def git_revision() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True)
+        return out.stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+def resume_path(out: Path) -> Path:
+    return REPO_ROOT / "var" / "train" / f"{out.stem}.resume.pt"
+
+
+def training_settings(config: dict, args: argparse.Namespace) -> dict:
+    settings = dict(TRAIN_DEFAULTS)
+    settings.update(config.get("training", {}))
+    for key in ("epochs", "steps_per_epoch", "pairs", "frames", "val_seed", "seed"):
+        value = getattr(args, key, None)
+        if value is not None:
+            settings[key] = value
+    if getattr(args, "train_seeds", None):
+        settings["train_seeds"] = [int(s) for s in args.train_seeds.split(",")]
+    overlap = set(settings["train_seeds"]) & ({settings["val_seed"]} | set(settings["eval_seeds"]))
+    if overlap:
+        raise ValueError(f"training seeds {sorted(overlap)} are also validation/evaluation towns")
+    return settings
+
+
+def make_batch(town: TownFrames, idx: np.ndarray, pre: PreprocessConfig, calibrated: bool, s: dict, rng):
+    frames = []
+    for i in idx:
+        calib = town.calib if calibrated and rng.random() >= s["calib_dropout"] else None
+        points, calib = augment_points(town.points[i], calib, rng)
+        frames.append(prepare_frame(augment_image(town.images[i], rng), points, calib, pre))
+    return collate(frames), torch.from_numpy(town.xy[idx])
+
+
+@torch.inference_mode()
+def embed_town(model: PlaceNet, town: TownFrames, calibrated: bool, batch_size: int = 16) -> np.ndarray:
+    model.eval()
+    pre = model.preprocess_config
+    calib = town.calib if calibrated else None
+    out = []
+    for start in range(0, len(town), batch_size):
+        frames = [
+            prepare_frame(town.images[i], town.points[i], calib, pre)
+            for i in range(start, min(start + batch_size, len(town)))
+        ]
+        out.append(model(collate(frames)).numpy())
+    return np.concatenate(out)
+
+
+def town_recall(model: PlaceNet, town: TownFrames, calibrated: bool) -> dict:
+    """R@1 per query run against the database run (25 m), and their mean (AR@1)."""
+    desc = embed_town(model, town, calibrated)
+    db = next(r for r, role in enumerate(town.run_roles) if role == "database")
+    db_idx = town.frames_of_run(db)
+    per_run = {}
+    for r, role in enumerate(town.run_roles):
+        if role != "query":
+            continue
+        q_idx = town.frames_of_run(r)
+        curve, n = recall_at_n(desc[db_idx], town.xy[db_idx], desc[q_idx], town.xy[q_idx], 25.0, 1)
+        if n:
+            per_run[town.run_conditions[r]] = float(curve[0])
+    return {"r1": per_run, "ar1": float(np.mean(list(per_run.values()))) if per_run else float("nan")}
+
+
+def load_town(seed: int, frames: int) -> TownFrames:
+    return TownFrames.load(read_synthtown(ensure_town(seed, frames)))
+
+
+def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -> dict:
+    torch.manual_seed(settings["seed"])
+    model = PlaceNet(config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=settings["lr"], weight_decay=settings["weight_decay"])
+    total_steps = settings["epochs"] * settings["steps_per_epoch"]
+    schedule = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: 0.5 * (1 + math.cos(math.pi * min(step, total_steps) / total_steps))
+    )
+    history: list[dict] = []
+    start_epoch, wall_before = 0, 0.0
+    state_file = resume_path(out)
+    if resume:
+        if not state_file.is_file():
+            raise FileNotFoundError(f"--resume: no training state at {state_file}")
+        state = torch.load(state_file, map_location="cpu", weights_only=True)
+        model.load_state_dict(state["state_dict"])
+        optimizer.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        history, start_epoch, wall_before = state["history"], state["epoch"] + 1, state["wall_s"]
+        print(f"resuming {out} after epoch {start_epoch}", file=sys.stderr)
+
+    towns = [load_town(seed, settings["frames"]) for seed in settings["train_seeds"]]
+    samplers = [PairSampler(t, settings["positive_m"], settings["negative_m"]) for t in towns]
+    val_town = load_town(settings["val_seed"], settings["frames"])
+    calibrated = uses_calibration(config)
+    pre = model.preprocess_config
+    started = time.time()
+    meta: dict = {}
+    for epoch in range(start_epoch, settings["epochs"]):
+        model.train()
+        rng = np.random.default_rng([settings["seed"], epoch])
+        torch.manual_seed(settings["seed"] * 1000 + epoch)
+        losses, active = [], []
+        bar = tqdm(range(settings["steps_per_epoch"]), desc=f"{config['variant']} epoch {epoch + 1}")
+        for _ in bar:
+            t = int(rng.integers(len(towns)))
+            batch, xy = make_batch(
+                towns[t], samplers[t].sample(settings["pairs"], rng), pre, calibrated, settings, rng
+            )
+            stats = batch_hard_triplet_loss(
+                model(batch), xy, settings["margin"], settings["positive_m"], settings["negative_m"]
+            )
+            optimizer.zero_grad(set_to_none=True)
+            stats.loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+            optimizer.step()
+            schedule.step()
+            losses.append(float(stats.loss))
+            active.append(stats.active_fraction)
+            bar.set_postfix(loss=f"{np.mean(losses[-10:]):.3f}", active=f"{np.mean(active[-10:]):.2f}")
+        val = town_recall(model, val_town, calibrated)
+        wall = wall_before + time.time() - started
+        history.append(
+            {
+                "epoch": epoch + 1,
+                "loss": float(np.mean(losses)),
+                "active": float(np.mean(active)),
+                "val_ar1": val["ar1"],
+                "val_r1": val["r1"],
+                "wall_s": round(wall, 1),
+            }
+        )
+        print(
+            f"epoch {epoch + 1}: loss {np.mean(losses):.4f}  val AR@1 {val['ar1']:.1f}  {val['r1']}",
+            file=sys.stderr,
+        )
+        meta = {
+            "trained": True,
+            "command": command,
+            "git_revision": git_revision(),
+            "data": {k: settings[k] for k in ("train_seeds", "val_seed", "eval_seeds", "frames")},
+            "settings": settings,
+            "epochs_done": epoch + 1,
+            "history": history,
+            "val_ar1": val["ar1"],
+            "val_r1": val["r1"],
+            "wall_s": round(wall, 1),
+            "torch_threads": torch.get_num_threads(),
+        }
+        sha = save_checkpoint(out, model, config, meta)
+        state_file.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(
+            {
+                "state_dict": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "schedule": schedule.state_dict(),
+                "history": history,
+                "epoch": epoch,
+                "wall_s": wall,
+            },
+            state_file,
+        )
+        sidecar = {"variant": config["variant"], "checkpoint_sha256": sha, "config": config, **meta}
+        out.with_suffix(".json").write_text(json.dumps(sidecar, indent=2) + "\n")
+    return meta
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", required=True, help="variant name (e.g. prfusion++) or config JSON path")
+    parser.add_argument(
+        "--out", required=True, type=Path, help="checkpoint to write (e.g. model/checkpoints/x.pt)"
+    )
+    parser.add_argument("--resume", action="store_true", help="continue from the last finished epoch")
+    parser.add_argument("--epochs", type=int)
+    parser.add_argument("--steps-per-epoch", dest="steps_per_epoch", type=int)
+    parser.add_argument("--pairs", type=int, help="anchor/positive pairs per batch (batch = 2 × pairs)")
+    parser.add_argument("--frames", type=int, help="database frames per training town")
+    parser.add_argument("--train-seeds", dest="train_seeds", help="comma-separated SynthTown seeds")
+    parser.add_argument("--val-seed", dest="val_seed", type=int)
+    parser.add_argument("--seed", type=int, help="initialisation / sampling seed")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+
+
+def main(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    config = load_config(args.config)
+    settings = training_settings(config, args)
+    command = "prfusion train " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["train"] else " ".join(sys.argv)
+    meta = train(config, args.out, settings, args.resume, command)
+    ar1 = meta.get("val_ar1", float("nan"))
+    print(
+        f"trained {config['variant']}: {meta.get('epochs_done', 0)} epochs, val AR@1 {ar1:.1f}, "
+        f"{meta.get('wall_s', 0):.0f} s -> {args.out}"
+    )
+    return 0

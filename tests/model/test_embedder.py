@@ -1,0 +1,112 @@
+import numpy as np
+import pytest
+import torch
+from model_testdata import TINY, synthetic_frame
+
+from model.checkpoint import file_sha256, init_checkpoint, read_checkpoint
+from model.config import VARIANTS, load_config
+from model.embedder import Embedder
+
+
+@pytest.fixture(scope="module")
+def tiny_pp(tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "pp.pt"
+    init_checkpoint(path, "prfusion++", TINY, seed=0)
+    return Embedder.load(path)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_every_variant_builds_and_embeds(variant, tmp_path, calib):
+    path = tmp_path / f"{variant}.pt"
+    sha = init_checkpoint(path, variant, TINY, seed=1)
+    emb = Embedder.load(path)
+    assert emb.variant == variant and emb.checkpoint_sha256 == sha == file_sha256(path)
+    image, pts = synthetic_frame(0)
+    out = emb.embed([image, image], [pts, pts], [calib, None])
+    assert out.shape == (2, emb.descriptor_dim) and out.dtype == np.float32
+    assert np.all(np.isfinite(out))
+    assert np.allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-5)
+    lfm_variants = {v for v in VARIANTS if v.startswith("prfusion++")} - {"prfusion++-no-lfm"}
+    assert emb.uses_calibration == (variant in lfm_variants)
+
+
+def test_descriptor_dims_follow_the_paper_layout():
+    from model.network import descriptor_dim
+
+    assert descriptor_dim(load_config("prfusion++")) == 384
+    assert descriptor_dim(load_config("late-fusion")) == 256
+    assert descriptor_dim(load_config("image-gem")) == 128
+
+
+def test_repeated_calls_are_bit_identical(tiny_pp, calib, frames):
+    images, points = zip(*frames, strict=True)
+    a = tiny_pp.embed(images, points, [calib] * 3)
+    b = tiny_pp.embed(images, points, [calib] * 3)
+    assert np.array_equal(a, b)
+
+
+def test_batch_equals_one_at_a_time(tiny_pp, calib, frames):
+    images, points = zip(*frames, strict=True)
+    batch = tiny_pp.embed(images, points, [calib, None, calib])
+    single = np.concatenate(
+        [tiny_pp.embed([i], [p], [c]) for i, p, c in zip(images, points, [calib, None, calib], strict=True)]
+    )
+    assert np.allclose(batch, single, atol=1e-5)
+
+
+def test_point_order_permutation_leaves_descriptor_unchanged(tiny_pp, calib):
+    image, pts = synthetic_frame(5)
+    perm = np.random.default_rng(0).permutation(len(pts))
+    a = tiny_pp.embed([image], [pts], [calib])
+    b = tiny_pp.embed([image], [pts[perm]], [calib])
+    assert np.array_equal(a, b)
+
+
+def test_calibration_matters_only_for_lfm_variants(tiny_pp, calib, tmp_path):
+    image, pts = synthetic_frame(3)
+    with_rig = tiny_pp.embed([image], [pts], [calib])
+    without = tiny_pp.embed([image], [pts], [None])
+    assert not np.allclose(with_rig, without, atol=1e-6)
+    assert tiny_pp.lfm_applied(calib) and not tiny_pp.lfm_applied(None)
+    init_checkpoint(tmp_path / "p.pt", "prfusion", TINY)
+    plain = Embedder.load(tmp_path / "p.pt")
+    assert np.array_equal(plain.embed([image], [pts], [calib]), plain.embed([image], [pts], [None]))
+
+
+def test_embedding_reacts_to_the_content(tiny_pp, calib):
+    (i0, p0), (i1, p1) = synthetic_frame(0), synthetic_frame(1)
+    a = tiny_pp.embed([i0, i1], [p0, p1], [calib, calib])
+    assert not np.allclose(a[0], a[1], atol=1e-4)
+
+
+def test_checkpoint_round_trip_gives_same_descriptors(tmp_path, calib):
+    from model.checkpoint import save_checkpoint
+
+    init_checkpoint(tmp_path / "a.pt", "prfusion++", TINY, seed=3)
+    first = Embedder.load(tmp_path / "a.pt")
+    sha = save_checkpoint(tmp_path / "b.pt", first.model, first.config, {"note": "copy"})
+    second = Embedder.load(tmp_path / "b.pt")
+    assert second.checkpoint_sha256 == sha == file_sha256(tmp_path / "b.pt")
+    image, pts = synthetic_frame(4)
+    assert np.array_equal(first.embed([image], [pts], [calib]), second.embed([image], [pts], [calib]))
+    payload = torch.load(tmp_path / "b.pt", weights_only=True)
+    assert payload["meta"] == {"note": "copy"} and payload["variant"] == "prfusion++"
+
+
+def test_load_errors_are_actionable(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        Embedder.load(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="not a readable"):
+        read_checkpoint(tmp_path / "junk.pt")
+
+
+def test_embed_rejects_mismatched_lengths(tiny_pp, calib):
+    image, pts = synthetic_frame(0)
+    with pytest.raises(ValueError, match="as many"):
+        tiny_pp.embed([image], [pts, pts], [calib])
+
+
+def test_unknown_variant_is_named():
+    with pytest.raises(FileNotFoundError, match="known"):
+        load_config("prfusion+++")

@@ -1,0 +1,95 @@
+import numpy as np
+import pytest
+import torch
+
+from model.augment import augment_image, augment_points
+from model.data import PairSampler, TownFrames
+from model.geometry import project_points
+from model.losses import batch_hard_triplet_loss, pairwise_distances
+from model.recall import one_percent_n, recall_at_n
+
+
+def test_batch_hard_triplet_loss_hand_computed():
+    desc = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.5, 0.0], [3.0, 0.0]])
+    pos = torch.tensor([[0.0, 0.0], [5.0, 0.0], [100.0, 0.0], [30.0, 0.0]])
+    # anchor 0: positive 1 (d=1), negative 2 (d=0.5; 3 is 30 m away: neither) -> 1 - 0.5 + 0.2
+    # anchor 1: positive 0 (d=1), negative 2 (d=0.5) -> 0.7; anchors 2, 3 have no positive
+    stats = batch_hard_triplet_loss(desc, pos, margin=0.2)
+    assert stats.valid_anchors == 2
+    assert torch.isclose(stats.loss, torch.tensor(0.7))
+
+
+def test_triplet_loss_zero_when_margin_met_and_gradient_finite():
+    desc = torch.tensor([[0.0, 0.0], [0.0, 0.0], [5.0, 0.0]], requires_grad=True)
+    pos = torch.tensor([[0.0, 0.0], [1.0, 0.0], [200.0, 0.0]])
+    stats = batch_hard_triplet_loss(desc, pos)
+    assert float(stats.loss) == 0.0
+    stats.loss.backward()
+    assert torch.all(torch.isfinite(desc.grad))
+
+
+def test_pairwise_distances():
+    x = torch.tensor([[0.0, 0.0], [3.0, 4.0]])
+    assert torch.allclose(pairwise_distances(x), torch.tensor([[0.0, 5.0], [5.0, 0.0]]), atol=1e-5)
+
+
+def test_recall_hand_computed():
+    db_xy = np.array([[0.0, 0.0], [100.0, 0.0], [200.0, 0.0]])
+    db_desc = np.eye(3)
+    q_xy = np.array([[5.0, 0.0], [195.0, 0.0], [1000.0, 0.0]])  # third has no positive: skipped
+    q_desc = np.array([[0.9, 0.1, 0.0], [0.0, 1.0, 0.2], [1.0, 0.0, 0.0]])
+    curve, n = recall_at_n(db_desc, db_xy, q_desc, q_xy, 25.0, 3)
+    assert n == 2 and curve.tolist() == [50.0, 100.0, 100.0]
+    assert one_percent_n(40) == 1 and one_percent_n(460) == 5
+
+
+def _town():
+    xy = np.array([[0, 0], [3, 0], [100, 0], [104, 0], [200, 0], [202, 0]], dtype=float)
+    return TownFrames(
+        "t",
+        [None] * 6,
+        [None] * 6,
+        xy,
+        np.array([0, 1, 0, 1, 0, 0]),
+        ["a", "b"],
+        ["database", "query"],
+        ["sun", "night"],
+        None,
+    )
+
+
+def test_pair_sampler_pairs_positives_from_another_run():
+    sampler = PairSampler(_town(), positive_m=10.0, negative_m=50.0)
+    assert 4 not in sampler.anchors and 5 not in sampler.anchors  # only run 0 near them
+    idx = sampler.sample(2, np.random.default_rng(0))
+    town = _town()
+    for a, p in idx.reshape(-1, 2):
+        assert town.run_id[a] != town.run_id[p]
+        assert np.linalg.norm(town.xy[a] - town.xy[p]) <= 10.0
+    anchors = idx[::2]
+    assert np.linalg.norm(town.xy[anchors[0]] - town.xy[anchors[1]]) > 50.0
+
+
+def test_pair_sampler_rejects_town_without_positives():
+    town = _town()
+    town.run_id[:] = 0
+    with pytest.raises(ValueError, match="no frame has a positive"):
+        PairSampler(town)
+
+
+def test_yaw_augmentation_keeps_projection_consistent(calib):
+    rng = np.random.default_rng(0)
+    pts = np.column_stack(
+        [rng.uniform(5, 30, 500), rng.uniform(-10, 10, 500), rng.uniform(-1, 3, 500), rng.random(500)]
+    ).astype(np.float32)
+    out, new_calib = augment_points(pts, calib, rng, max_yaw_rad=0.2, dropout=0.0, jitter_m=0.0)
+    assert not np.allclose(out[:, :3], pts[:, :3], atol=1e-3)
+    uv_old, _, _ = project_points(pts[:, :3], calib)
+    uv_new, _, _ = project_points(out[:, :3], new_calib)
+    assert np.allclose(uv_old, uv_new, atol=1e-2)
+
+
+def test_image_augmentation_changes_pixels_keeps_shape():
+    image = np.full((24, 32, 3), 128, np.uint8)
+    out = augment_image(image, np.random.default_rng(0))
+    assert out.shape == image.shape and out.dtype == np.uint8 and not np.array_equal(out, image)
