@@ -1,0 +1,113 @@
+"""Figures for docs/SYNTHTOWN.md: the same place in every condition (camera + LiDAR bird's-eye view)
+and a top-down town map with the route.
+
+    python -m synth.figures --seed 7 --out docs/img/synthtown [--frames 120] [--places 40,95]
+
+Renders in memory (nothing else is written) and saves small PNGs.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from model.geometry import pose_distance
+from synth.frame import CONDITIONS, Dataset
+from synth.generate import SynthTown, synthtown_dataset
+
+BEV_RANGE_M = 40.0
+
+
+def bev_image(points: np.ndarray, size: int = 240, half_range_m: float = BEV_RANGE_M) -> np.ndarray:
+    """LiDAR bird's-eye view (x forward = up), coloured by height, brightness by intensity."""
+    img = np.full((size, size, 3), 12, np.uint8)
+    xyz = points[:, :3]
+    scale = size / (2 * half_range_m)
+    col = (size / 2 - xyz[:, 1] * scale).astype(int)
+    row = (size / 2 - xyz[:, 0] * scale).astype(int)
+    inside = (col >= 0) & (col < size) & (row >= 0) & (row < size)
+    z = np.clip((xyz[inside, 2] + 1.8) / 12.0, 0, 1)
+    hue = ((1 - z) * 120).astype(np.uint8)  # OpenCV hue 0..180: blue (high) → red (ground)
+    val = (110 + 145 * np.clip(points[inside, 3] * 2.0, 0, 1)).astype(np.uint8)
+    hsv = np.stack([hue, np.full_like(hue, 230), val], 1)[None]
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
+    order = np.argsort(xyz[inside, 2])  # higher points drawn last
+    img[row[inside][order], col[inside][order]] = rgb[order]
+    cv2.circle(img, (size // 2, size // 2), 3, (255, 255, 255), -1)
+    return img
+
+
+def label(img: np.ndarray, text: str) -> np.ndarray:
+    out = img.copy()
+    cv2.putText(out, text, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(out, text, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def condition_grid(dataset: Dataset, db_index: int) -> np.ndarray:
+    """Rows = database frame then the nearest frame of each query run; columns = camera | BEV."""
+    db = dataset.database_runs[0]
+    rows = []
+    for run in [db, *dataset.query_runs]:
+        i = db_index if run is db else int(np.argmin(pose_distance(run.poses, db.poses[db_index])))
+        frame = run[i]
+        d = float(pose_distance(run.poses[i], db.poses[db_index]))
+        cam = label(frame.image, f"{run.name} ({run.condition})")
+        bev = label(bev_image(frame.points, size=frame.image.shape[0]), f"{len(frame.points)} pts, {d:.1f} m")
+        rows.append(np.concatenate([cam, bev], axis=1))
+    return np.concatenate(rows, axis=0)
+
+
+def town_map(synth: SynthTown, size: int = 560) -> np.ndarray:
+    """Top view: roads grey, buildings by façade style colour, trees green, route magenta."""
+    lo, hi = synth.town.bounds
+    scale = size / float(np.max(hi - lo))
+    img = np.full((size, size, 3), (70, 92, 46), np.uint8)
+    mesh = synth.town.scene_mesh("summer", "map")
+    tri = mesh.vertices[mesh.triangles]
+    order = np.argsort(tri[:, :, 2].max(1))
+    for t in order:
+        if tri[t, :, 2].max() - tri[t, :, 2].min() > 0.5:  # walls: seen edge-on from above
+            continue
+        pts = ((tri[t, :, :2] - lo) * scale).astype(np.int32)
+        pts[:, 1] = size - 1 - pts[:, 1]
+        colour = tuple(int(c * 255) for c in mesh.albedo[t])
+        cv2.fillConvexPoly(img, pts, colour)
+    route = ((synth.route.points - lo) * scale).astype(np.int32)
+    route[:, 1] = size - 1 - route[:, 1]
+    cv2.polylines(img, [route], False, (230, 40, 200), 2, cv2.LINE_AA)
+    return img
+
+
+def save_png(path: Path, rgb: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--out", default="docs/img/synthtown")
+    parser.add_argument("--frames", type=int, default=120)
+    parser.add_argument("--places", default="30,95", help="database frame indices to show")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    dataset = synthtown_dataset(args.seed, args.frames, CONDITIONS)
+    for k in (int(p) for p in args.places.split(",")):
+        grid = condition_grid(dataset, k)
+        half = cv2.resize(
+            grid, (grid.shape[1] * 3 // 4, grid.shape[0] * 3 // 4), interpolation=cv2.INTER_AREA
+        )
+        save_png(out / f"place_{k:03d}_conditions.png", half)
+    save_png(out / "town_map.png", town_map(SynthTown.plan(args.seed, args.frames)))
+    print(f"figures written to {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
