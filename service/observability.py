@@ -28,7 +28,7 @@ access_log = logging.getLogger("prfusion.access")
 class JsonFormatter(logging.Formatter):
     """One JSON object per line: ts, level, logger, msg, request_id and any ``extra=`` fields."""
 
-    _skip = set(logging.makeLogRecord({}).__dict__) | {"message", "asctime"}
+    _skip = set(logging.makeLogRecord({}).__dict__) | {"message", "asctime", "color_message"}
 
     def format(self, record: logging.LogRecord) -> str:
         entry: dict[str, Any] = {

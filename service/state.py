@@ -109,9 +109,10 @@ class ServiceState:
                 on_batch=self.metrics.observe_batch,
             )
             self.inference.start()
-            self.metrics.places.set(self.store_pool.submit(store.count).result())
             if self._on_ready is not None:
                 self._on_ready(self)
+            places = self.store_pool.submit(store.count).result()
+            self.metrics.places.set(places)
         except Exception as err:  # stays not-ready; /readyz says why
             self.load_error = f"{type(err).__name__}: {err}"
             log.exception("loading model or index failed", extra={"event": "load_failed"})
@@ -124,7 +125,7 @@ class ServiceState:
                 "event": "ready",
                 "variant": embedder.variant,
                 "descriptor_dim": embedder.descriptor_dim,
-                "places": int(self.metrics.places._value.get()),
+                "places": places,
                 "load_s": round(time.perf_counter() - started, 2),
             },
         )

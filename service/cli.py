@@ -1,0 +1,91 @@
+"""`prfusion serve`: run the HTTP service on uvicorn (flags override ``PRFUSION_*`` variables)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from service.settings import Settings, is_loopback_host
+
+log = logging.getLogger("prfusion.service")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", help="address to bind (default 127.0.0.1; others need API keys)")
+    parser.add_argument("--port", type=int, help="port (default 8000)")
+    parser.add_argument("--data-dir", type=Path, help="place store directory (default ./var)")
+    parser.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped prfusion++)")
+    parser.add_argument("--keys-file", type=Path, help="API keys file: role:TOKEN per line")
+    parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
+    parser.add_argument(
+        "--demo",
+        action="store_true",
+        help="dev mode of `make serve`: keys in <data-dir>/keys, a demo map section, a curl example",
+    )
+
+
+def settings_from_args(args: argparse.Namespace) -> Settings:
+    flags = {
+        "host": args.host,
+        "port": args.port,
+        "data_dir": args.data_dir,
+        "checkpoint": args.checkpoint,
+        "keys_file": args.keys_file,
+        "log_level": args.log_level,
+        "demo": True if args.demo else None,
+    }
+    return Settings(**{name: value for name, value in flags.items() if value is not None})
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        settings = settings_from_args(args)
+    except ValueError as err:
+        print(f"prfusion serve: invalid settings: {err}", file=sys.stderr)
+        return 2
+
+    on_ready = None
+    if settings.demo:
+        from service.demo import banner, enroll_demo_section, ensure_dev_keys
+
+        keys_path = settings.keys_file or settings.data_dir / "keys"
+        tokens, created = ensure_dev_keys(keys_path)
+        settings = settings.model_copy(update={"keys_file": keys_path})
+        print(banner(tokens, keys_path, created, settings.host, settings.port), flush=True)
+        on_ready = enroll_demo_section
+
+    try:
+        keys = settings.key_table()
+    except ValueError as err:
+        print(f"prfusion serve: {err}", file=sys.stderr)
+        return 2
+    if not keys and not is_loopback_host(settings.host):
+        print(
+            f"prfusion serve: refusing to bind {settings.host} without API keys; set PRFUSION_API_KEYS="
+            '"reader:TOKEN,operator:TOKEN,admin:TOKEN" or --keys-file, or bind 127.0.0.1',
+            file=sys.stderr,
+        )
+        return 2
+
+    import uvicorn
+
+    from index.threads import available_cores, configure_threads
+    from service.app import create_app
+    from service.observability import configure_logging
+
+    configure_logging(settings.log_level)
+    configure_threads(settings.torch_threads or available_cores(), settings.faiss_threads or None)
+    if not keys:
+        log.warning("no API keys configured: every request is served as admin (loopback only)")
+    app = create_app(settings, on_ready=on_ready)
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_config=None,
+        access_log=False,
+        timeout_graceful_shutdown=10,
+    )
+    return 0
