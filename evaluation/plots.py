@@ -1,0 +1,124 @@
+"""PNG plots of one or several reports (one curve per model): AR@N, AR@1 vs threshold, per-condition
+bars and the robustness sweeps. Uses matplotlib's object API (no pyplot, no global backend), so it
+runs headless and never touches a caller's matplotlib state."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+Reports = Mapping[str, Mapping[str, Any]]  # label (model name) → report dict
+
+
+def _value(v: float | None) -> float:
+    return float("nan") if v is None else float(v)
+
+
+def _figure(width: float = 5.0, height: float = 3.6):
+    fig = Figure(figsize=(width, height))
+    return fig, fig.subplots()
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_ar_curve(reports: Reports, path: Path) -> Path:
+    """AR@N against N (N = 1..25)."""
+    fig, ax = _figure()
+    for label, report in reports.items():
+        ns = [int(n) for n in report["AR@N"]]
+        ax.plot(ns, [_value(v) for v in report["AR@N"].values()], marker="o", markersize=3, label=label)
+    ax.set(xlabel="N (top-N retrievals)", ylabel="AR@N (%)", title="Average Recall@N", ylim=(0, 100.5))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_threshold(reports: Reports, path: Path) -> Path:
+    """AR@1 against the positive threshold (10–25 m)."""
+    fig, ax = _figure()
+    for label, report in reports.items():
+        curve = report["AR@1_vs_threshold"]
+        ax.plot(
+            [float(t) for t in curve],
+            [_value(v) for v in curve.values()],
+            marker="o",
+            markersize=3,
+            label=label,
+        )
+    ax.set(
+        xlabel="positive threshold (m)", ylabel="AR@1 (%)", title="AR@1 against threshold", ylim=(0, 100.5)
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_conditions(reports: Reports, path: Path) -> Path:
+    """Per-condition R@1 bars, one bar group per condition, one bar per model."""
+    conditions: list[str] = []
+    for report in reports.values():
+        conditions += [c for c in report["R@1_by_condition"] if c not in conditions]
+    fig, ax = _figure(max(5.0, 0.9 * len(conditions) * max(1, len(reports))))
+    width = 0.8 / max(1, len(reports))
+    x = np.arange(len(conditions))
+    for i, (label, report) in enumerate(reports.items()):
+        values = [_value(report["R@1_by_condition"].get(c)) for c in conditions]
+        ax.bar(x + i * width - 0.4 + width / 2, values, width, label=label)
+    ax.set_xticks(x, [c or "(none)" for c in conditions])
+    ax.set(ylabel="R@1 (%)", title="R@1 by condition", ylim=(0, 100.5))
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_noise(reports: Reports, path: Path) -> Path:
+    """AR@1 against the image Gaussian-noise intensity α."""
+    fig, ax = _figure()
+    for label, report in reports.items():
+        points = report.get("robustness", {}).get("image_noise", [])
+        ax.plot([p["alpha"] for p in points], [_value(p["AR@1"]) for p in points], marker="o", label=label)
+    ax.set(xlabel="noise intensity α (image in [0, 1])", ylabel="AR@1 (%)", title="Image Gaussian noise")
+    ax.set_ylim(0, 100.5)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def plot_extrinsic(reports: Reports, path: Path) -> Path:
+    """AR@1 over the (t_e, r_e) extrinsic-error grid, in the order the grid was run."""
+    fig, ax = _figure(6.0)
+    ticks: list[str] = []
+    for label, report in reports.items():
+        points = report.get("robustness", {}).get("extrinsic", [])
+        ticks = ticks if len(ticks) >= len(points) else [f"{p['t_e']:g} m\n{p['r_e_deg']:g}°" for p in points]
+        ax.plot(range(len(points)), [_value(p["AR@1"]) for p in points], marker="o", label=label)
+    ax.set_xticks(range(len(ticks)), ticks, fontsize=7)
+    ax.set(xlabel="extrinsic error (t_e, r_e)", ylabel="AR@1 (%)", title="Extrinsic calibration error")
+    ax.set_ylim(0, 100.5)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def write_plots(out_dir: str | Path, reports: Reports) -> list[str]:
+    """Every plot the reports have data for, as PNGs under ``out_dir``; returns their file names."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = [
+        plot_ar_curve(reports, out_dir / "ar_at_n.png"),
+        plot_threshold(reports, out_dir / "ar1_vs_threshold.png"),
+        plot_conditions(reports, out_dir / "r1_by_condition.png"),
+    ]
+    if any(r.get("robustness", {}).get("image_noise") for r in reports.values()):
+        written.append(plot_noise(reports, out_dir / "ar1_vs_image_noise.png"))
+    if any(r.get("robustness", {}).get("extrinsic") for r in reports.values()):
+        written.append(plot_extrinsic(reports, out_dir / "ar1_vs_extrinsic_error.png"))
+    return [p.name for p in written]

@@ -1,0 +1,152 @@
+"""The HTTP harness against a live service (tiny untrained PRFusion++), on a tiny SynthTown-layout set."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import OPERATOR_TOKEN, READER_TOKEN, write_tiny_dataset
+
+import prfusion_cli
+from evaluation.harness import CACHE_NAME, EvalOptions, gaussian_noise, open_dataset, run_evaluation
+from evaluation.report import recompute_ar1
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    return write_tiny_dataset(tmp_path_factory.mktemp("tinytown"))
+
+
+@pytest.fixture(scope="module")
+def first_report(live_server, dataset_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report")
+    code = prfusion_cli.main(
+        [
+            "eval",
+            "--server",
+            live_server.url,
+            "--dataset",
+            str(dataset_dir),
+            "--token",
+            OPERATOR_TOKEN,
+            "--out",
+            str(out),
+            "--k",
+            "5",
+            "--batch-size",
+            "3",
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    return out, json.loads((out / "report.json").read_text())
+
+
+def test_report_holds_raw_answers_and_recomputes(first_report):
+    out, report = first_report
+    assert {"report.json", "report.md", "ar_at_n.png", "r1_by_condition.png"} <= {
+        p.name for p in out.iterdir()
+    }
+    assert report["database_size"] == 6 and report["query_count"] == 8 and report["skipped_queries"] == 1
+    assert report["AR@1"] == pytest.approx(recompute_ar1(report), abs=1e-3)
+    assert set(report["AR@N"]) == {"1", "2", "3", "4", "5"}
+    assert set(report["R@1_by_condition"]) == {"sun", "night"}
+    db_ids = {d["place_id"] for d in report["database"]}
+    for query in report["queries"]:
+        assert {"run", "frame", "x", "y", "results"} <= set(query)
+        distances = [r["distance"] for r in query["results"]]
+        assert len(distances) == 5 and distances == sorted(distances)
+        assert {r["place_id"] for r in query["results"]} <= db_ids
+    assert report["enrollment"]["enrolled_now"] == 6
+    assert report["rig_id"] and report["server"]["model"]
+    assert "$TOKEN" in report["command"] and OPERATOR_TOKEN not in (out / "report.md").read_text()
+
+
+def test_rerun_does_not_re_enroll_and_reuses_cached_answers(first_report, live_server, dataset_dir, tmp_path):
+    out, report = first_report
+    again = run_evaluation(
+        EvalOptions(
+            server=live_server.url, dataset=dataset_dir, token=OPERATOR_TOKEN, out=out, k=5, progress=False
+        )
+    )
+    assert again["enrollment"]["enrolled_now"] == 0 and again["enrollment"]["already_held"] == 6
+    assert again["query_timing"]["frames_sent"] == 0  # every answer came from queries.partial.jsonl
+    assert again["AR@N"] == report["AR@N"]
+    fresh = run_evaluation(
+        EvalOptions(
+            server=live_server.url,
+            dataset=dataset_dir,
+            token=OPERATOR_TOKEN,
+            out=tmp_path,
+            k=5,
+            progress=False,
+        )
+    )
+    assert fresh["query_timing"]["frames_sent"] == 8
+    assert [q["results"] for q in fresh["queries"]] == [
+        q["results"] for q in report["queries"]
+    ]  # deterministic
+
+
+def test_robustness_sweeps(live_server, dataset_dir, tmp_path):
+    report = run_evaluation(
+        EvalOptions(
+            server=live_server.url,
+            dataset=dataset_dir,
+            token=OPERATOR_TOKEN,
+            out=tmp_path,
+            k=5,
+            robustness=True,
+            noise_alphas=(0.0, 0.3),
+            extrinsic_grid=((0.0, 0.0), (0.5, 5.0)),
+            robustness_stride=2,
+            progress=False,
+        )
+    )
+    robustness = report["robustness"]
+    assert [p["alpha"] for p in robustness["image_noise"]] == [0.0, 0.3]
+    assert robustness["query_stride"] == 2
+    cached = [json.loads(line)["pass"] for line in (tmp_path / CACHE_NAME).read_text().splitlines()]
+    assert cached.count("noise-0.3") == 4  # every 2nd of 2 × 4 query frames
+    if report["lfm_used"]:
+        assert [(p["t_e"], p["r_e_deg"]) for p in robustness["extrinsic"]] == [(0.0, 0.0), (0.5, 5.0)]
+        assert cached.count("extrinsic-0.5-5") == 4
+    else:
+        assert robustness["extrinsic_skipped"]
+    assert "ar1_vs_image_noise.png" in report["plots"]
+
+
+def test_reader_token_cannot_enroll(live_server, dataset_dir, tmp_path, capsys):
+    code = prfusion_cli.main(
+        [
+            "eval",
+            "--server",
+            live_server.url,
+            "--dataset",
+            str(dataset_dir),
+            "--token",
+            READER_TOKEN,
+            "--out",
+            str(tmp_path),
+            "--section",
+            "other",
+            "--no-progress",
+        ]
+    )
+    assert code == 1
+    assert "403" in capsys.readouterr().err
+
+
+def test_open_dataset_rejects_unknown_layouts(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"manifest\.json"):
+        open_dataset(tmp_path)
+
+
+def test_gaussian_noise_is_repeatable_and_scaled():
+    image = np.full((40, 50, 3), 128, np.uint8)
+    a = gaussian_noise(0.1, seed=1)(image, "q", 3)
+    assert np.array_equal(a, gaussian_noise(0.1, seed=1)(image, "q", 3))
+    assert not np.array_equal(a, gaussian_noise(0.1, seed=1)(image, "q", 4))
+    std = (a.astype(float) - 128).std()
+    assert 0.1 * 255 * 0.9 < std < 0.1 * 255 * 1.1  # α is relative to an image in [0, 1]
