@@ -275,11 +275,12 @@ class PlaceIndex:
         return hits
 
     # ---- persistence ----------------------------------------------------------------------------
-    def to_bytes(self) -> bytes:
-        return faiss.serialize_index(self.faiss_index).tobytes()
+    def serialize(self) -> np.ndarray:
+        """The FAISS index as a uint8 array (written to the snapshot from this buffer, uncopied)."""
+        return faiss.serialize_index(self.faiss_index)
 
     @classmethod
-    def from_bytes(cls, payload: bytes, dim: int, config: AnnConfig) -> PlaceIndex:
+    def from_bytes(cls, payload: bytes | memoryview, dim: int, config: AnnConfig) -> PlaceIndex:
         """An index read from snapshot bytes, without labels: the store attaches them from SQLite."""
         # No downcast_index here: the deserialised proxy owns the C++ object, and dropping it for a
         # downcast proxy would free the index under our feet. FAISS already returns IndexIDMap2.

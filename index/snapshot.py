@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 MAGIC = b"PRFIDX\x00\x01"
 FORMAT_VERSION = 1
 _PREFIX = struct.Struct("<8sIIQ32s")
@@ -45,28 +47,34 @@ class SnapshotHeader:
     created_at: float
 
 
-def write_snapshot(path: Path, header: SnapshotHeader, payload: bytes) -> None:
+def write_snapshot(path: Path, header: SnapshotHeader, payload: bytes | memoryview | np.ndarray) -> None:
     """Write atomically: temp file in the same directory, fsync, rename over ``path``, fsync the dir.
 
     A crash at any point leaves either the old snapshot or the new one at ``path``, never a mix; a
-    stale temp file may remain and is removed by :func:`remove_stale_temps`.
+    stale temp file may remain and is removed by :func:`remove_stale_temps`. ``payload`` is written
+    from its buffer (no copy: a large index is gigabytes).
     """
+    body = memoryview(payload).cast("B")
     header_json = json.dumps(header.__dict__, sort_keys=True).encode()
-    checksum = hashlib.sha256(header_json + payload).digest()
-    prefix = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(header_json), len(payload), checksum)
+    hasher = hashlib.sha256(header_json)
+    hasher.update(body)
+    prefix = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(header_json), body.nbytes, hasher.digest())
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
     with open(tmp, "wb") as handle:
         handle.write(prefix)
         handle.write(header_json)
-        handle.write(payload)
+        handle.write(body)
         handle.flush()
         os.fsync(handle.fileno())
     os.replace(tmp, path)
     fsync_dir(path.parent)
 
 
-def read_snapshot(path: Path) -> tuple[SnapshotHeader, bytes]:
-    """Read and verify a snapshot; raises :class:`SnapshotError` naming the first problem found."""
+def read_snapshot(path: Path) -> tuple[SnapshotHeader, memoryview]:
+    """Read and verify a snapshot; raises :class:`SnapshotError` naming the first problem found.
+
+    The payload comes back as a view into the file's bytes (no second copy of a large index).
+    """
     try:
         blob = path.read_bytes()
     except FileNotFoundError as exc:
@@ -85,15 +93,15 @@ def read_snapshot(path: Path) -> tuple[SnapshotHeader, bytes]:
         raise SnapshotError(
             f"snapshot {path} is truncated or padded ({len(blob)} bytes, expected {expected})"
         )
-    body = blob[_PREFIX.size :]
+    body = memoryview(blob)[_PREFIX.size :]
     if hashlib.sha256(body).digest() != checksum:
         raise SnapshotError(f"snapshot {path} fails its checksum (corrupted)")
     try:
-        fields = json.loads(body[:header_len].decode())
+        fields = json.loads(bytes(body[:header_len]).decode())
         header = SnapshotHeader(**fields)
     except (ValueError, TypeError) as exc:  # checksum passed, so this is a writer bug, not damage
         raise SnapshotError(f"snapshot {path} has an unreadable header: {exc}") from exc
-    return header, bytes(body[header_len:])
+    return header, body[header_len:]
 
 
 def remove_stale_temps(path: Path) -> int:

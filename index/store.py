@@ -668,7 +668,7 @@ class PlaceStore:
 
     def _snapshot_locked(self) -> dict:
         index = self._index  # no mutation can happen: we hold the writer mutex
-        payload = index.to_bytes()
+        payload = index.serialize()
         header = SnapshotHeader(
             dim=self.dim,
             checkpoint_sha256=self.checkpoint_sha256,
@@ -685,12 +685,12 @@ class PlaceStore:
                 f"cannot write the index snapshot {self._snapshot_path}: {exc}"
             ) from exc
         self._snapshot_seq = self._last_seq
-        logger.info("index snapshot at seq %d (%d bytes)", self._last_seq, len(payload))
+        logger.info("index snapshot at seq %d (%d bytes)", self._last_seq, payload.nbytes)
         return {
             "seq": self._last_seq,
             "path": str(self._snapshot_path),
             "index_type": index.index_type,
-            "bytes": len(payload),
+            "bytes": int(payload.nbytes),
         }
 
     def _maybe_snapshot(self) -> None:

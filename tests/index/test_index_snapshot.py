@@ -211,7 +211,7 @@ def test_snapshot_whose_vectors_disagree_with_sqlite_is_rebuilt(tmp_path, record
         before = search_all(store, queries, k=3)
     impostor = PlaceIndex(DIM, AnnConfig(), index_type="flat")  # same ids, other vectors
     impostor.add(list(range(1, 21)), vectors(15, 20), [f"x{i}" for i in range(20)], ["s"] * 20)
-    write_snapshot(tmp_path / SNAPSHOT_FILENAME, header, impostor.to_bytes())
+    write_snapshot(tmp_path / SNAPSHOT_FILENAME, header, impostor.serialize())
     with caplog.at_level(logging.WARNING, logger="prfusion.index"):
         reopened = PlaceStore(tmp_path, DIM, SHA)
     assert "differs from SQLite" in caplog.text
