@@ -230,3 +230,51 @@ def write_report(out_dir: str | Path, report: Mapping[str, Any]) -> tuple[Path, 
     json_path.write_text(json.dumps(report, indent=1, allow_nan=False) + "\n")
     md_path.write_text(render_markdown(report))
     return json_path, md_path
+
+
+def render_comparison(reports: Mapping[str, Mapping[str, Any]], title: str = "Results") -> str:
+    """The paper's Boreas-style table (per-condition R@1, AR@1%, AR@1), one row per model / report."""
+    conditions: list[str] = []
+    for report in reports.values():
+        conditions += [c for c in report["R@1_by_condition"] if c not in conditions]
+    lines = [
+        f"## {title}",
+        "",
+        "| model | " + " | ".join([*conditions, "AR@1%", "AR@1"]) + " |",
+        "|---|" + "---|" * (len(conditions) + 2),
+    ]
+    for label, report in reports.items():
+        cells = [_fmt(report["R@1_by_condition"].get(c)) for c in conditions]
+        lines.append(
+            f"| {label} | " + " | ".join([*cells, _fmt(report["AR@1%"]), _fmt(report["AR@1"])]) + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def compare_main(argv: Sequence[str] | None = None) -> int:
+    """`python -m evaluation.report LABEL=REPORT.json ... --out DIR`: comparison table + combined plots."""
+    import argparse
+
+    from evaluation.plots import write_plots
+
+    parser = argparse.ArgumentParser(prog="python -m evaluation.report", description=compare_main.__doc__)
+    parser.add_argument("reports", nargs="+", help="LABEL=path/to/report.json (one per model)")
+    parser.add_argument("--out", required=True, type=Path, help="folder for comparison.md and the plots")
+    parser.add_argument("--title", default="Results")
+    args = parser.parse_args(argv)
+    reports: dict[str, dict[str, Any]] = {}
+    for item in args.reports:
+        label, sep, path = item.partition("=")
+        if not sep:
+            parser.error(f"expected LABEL=path/to/report.json, got {item!r}")
+        reports[label] = json.loads(Path(path).read_text())
+    args.out.mkdir(parents=True, exist_ok=True)
+    plots = write_plots(args.out, reports)
+    text = render_comparison(reports, args.title) + "\n" + "\n".join(f"![{Path(p).stem}]({p})" for p in plots)
+    (args.out / "comparison.md").write_text(text + "\n")
+    print(f"compared {len(reports)} reports -> {args.out / 'comparison.md'} and {len(plots)} plots")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(compare_main())

@@ -7,7 +7,14 @@ import json
 import pytest
 
 from evaluation.plots import write_plots
-from evaluation.report import recompute_ar1, render_markdown, summarize, write_report
+from evaluation.report import (
+    compare_main,
+    recompute_ar1,
+    render_comparison,
+    render_markdown,
+    summarize,
+    write_report,
+)
 
 DATABASE = [
     {"place_id": f"db{i}", "run": "db", "frame": f"{i:06d}", "x": 30.0 * i, "y": 0.0} for i in range(4)
@@ -126,3 +133,27 @@ def test_report_files_markdown_and_plots(tmp_path):
     assert "| 0.2 | – |" in md  # a missing figure is shown as a dash, not NaN
     assert "prfusion eval --server X" in md and "![ar_at_n](ar_at_n.png)" in md
     assert render_markdown(loaded) == md
+
+
+def test_comparison_table_and_command(tmp_path):
+    base = summarize(DATABASE, QUERIES)
+    better = {**base, "AR@1": 50.0, "R@1_by_condition": {"sun": 100.0, "snow": 10.0}}
+    (tmp_path / "a.json").write_text(json.dumps(base))
+    (tmp_path / "b.json").write_text(json.dumps(better))
+    assert (
+        compare_main(
+            [
+                f"points={tmp_path / 'a.json'}",
+                f"prfusion++={tmp_path / 'b.json'}",
+                "--out",
+                str(tmp_path / "cmp"),
+            ]
+        )
+        == 0
+    )
+    md = (tmp_path / "cmp" / "comparison.md").read_text()
+    assert "| model | sun | night | snow | AR@1% | AR@1 |" in md
+    assert "| points | 50.0 | 0.0 | – | 25.0 | 25.0 |" in md
+    assert "| prfusion++ | 100.0 | – | 10.0 | 25.0 | 50.0 |" in md
+    assert (tmp_path / "cmp" / "ar_at_n.png").is_file()
+    assert render_comparison({"x": base}, "T").startswith("## T")
