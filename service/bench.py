@@ -1,0 +1,204 @@
+"""`prfusion bench http [--json]`: the service end to end over loopback HTTP, in one run.
+
+Starts its own server process (fresh data directory, the shipped checkpoint unless --checkpoint),
+enrolls a SynthTown database run with batch enrollment, then measures query latency (p50/p99) and
+throughput at 1, 4 and 16 concurrent clients. Payloads are encoded before timing starts, so the
+numbers are the server's (decode + model + search + HTTP), not the client's encoding.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import secrets
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from service.client import FramePayload, PRFusionClient
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped prfusion++)")
+    parser.add_argument("--clients", default="1,4,16", help="concurrency levels, comma separated")
+    parser.add_argument(
+        "--queries", type=int, default=24, help="queries per client count level (at least 2/client)"
+    )
+    parser.add_argument("--frames", type=int, default=32, help="database frames to enroll")
+    parser.add_argument("--batch", type=int, default=16, help="frames per batch enrollment request")
+    parser.add_argument("--seed", type=int, default=11, help="SynthTown seed of the frames")
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _synthtown_payloads(seed: int, frames: int) -> tuple[list[FramePayload], list[dict], list[FramePayload]]:
+    from synth.generate import synthtown_dataset
+    from synth.layout import encode_png
+
+    dataset = synthtown_dataset(seed, frames=frames, conditions=("sun",))
+    database = next(r for r in dataset.runs if r.role == "database")
+    queries = next(r for r in dataset.runs if r.role == "query")
+
+    def payload(frame) -> FramePayload:
+        points = np.ascontiguousarray(frame.points, dtype="<f4").tobytes()
+        return FramePayload("image.png", encode_png(frame.image), "points.bin", points)
+
+    db_frames, metas = [], []
+    for i in tqdm(range(len(database)), desc="render database", file=sys.stderr):
+        frame = database[i]
+        db_frames.append(payload(frame))
+        metas.append({"place_id": f"bench-{i:06d}", "section": "bench", "x": frame.x, "y": frame.y})
+    count = min(len(queries), 16)
+    query_frames = [payload(queries[i]) for i in tqdm(range(count), desc="render queries", file=sys.stderr)]
+    return db_frames, metas, query_frames
+
+
+class Server:
+    """`prfusion serve` in a child process on a free loopback port with throwaway keys and data."""
+
+    def __init__(self, checkpoint: Path | None, data_dir: Path) -> None:
+        self.port = _free_port()
+        self.token = secrets.token_urlsafe(16)
+        env = {**os.environ, "PRFUSION_API_KEYS": f"admin:{self.token}", "PRFUSION_LOG_LEVEL": "warning"}
+        command = [sys.executable, str(REPO_ROOT / "prfusion_cli.py"), "serve", "--port", str(self.port)]
+        command += ["--data-dir", str(data_dir)]
+        if checkpoint is not None:
+            command += ["--checkpoint", str(checkpoint)]
+        self.process = subprocess.Popen(command, env=env, cwd=REPO_ROOT, stderr=subprocess.DEVNULL)
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def stop(self) -> None:
+        self.process.terminate()
+        try:
+            self.process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+
+
+def _percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
+
+
+def measure_queries(url: str, token: str, frames: list[FramePayload], clients: int, total: int) -> dict:
+    """``total`` queries spread over ``clients`` threads, each with its own connection."""
+    per_client = max(2, total // clients)
+    latencies: list[float] = []
+    lock = threading.Lock()
+    barrier = threading.Barrier(clients + 1)
+    errors: list[str] = []
+
+    def worker(index: int) -> None:
+        with PRFusionClient(url, token, timeout=300) as client:
+            barrier.wait()
+            for j in range(per_client):
+                frame = frames[(index * per_client + j) % len(frames)]
+                started = time.perf_counter()
+                try:
+                    client.query(frame.image, frame.points, k=5, section="bench")
+                except Exception as err:  # recorded, reported, not fatal to the other clients
+                    errors.append(str(err))
+                    continue
+                with lock:
+                    latencies.append(time.perf_counter() - started)
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(clients)]
+    for thread in threads:
+        thread.start()
+    barrier.wait()
+    started = time.perf_counter()
+    for thread in threads:
+        thread.join()
+    wall = time.perf_counter() - started
+    return {
+        "clients": clients,
+        "queries": len(latencies),
+        "errors": len(errors),
+        "p50_ms": round(_percentile(latencies, 50) * 1000, 1),
+        "p99_ms": round(_percentile(latencies, 99) * 1000, 1),
+        "throughput_qps": round(len(latencies) / wall, 2),
+    }
+
+
+def measure_enroll(client: PRFusionClient, frames: list[FramePayload], metas: list[dict], batch: int) -> dict:
+    started = time.perf_counter()
+    for start in range(0, len(frames), batch):
+        client.enroll_batch(frames[start : start + batch], metas[start : start + batch])
+    seconds = time.perf_counter() - started
+    return {
+        "frames": len(frames),
+        "batch": batch,
+        "seconds": round(seconds, 2),
+        "frames_per_s": round(len(frames) / seconds, 2),
+    }
+
+
+def run(args: argparse.Namespace) -> dict:
+    levels = [int(c) for c in args.clients.split(",") if c.strip()]
+    db_frames, metas, query_frames = _synthtown_payloads(args.seed, args.frames)
+    with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as data_dir:
+        server = Server(args.checkpoint, Path(data_dir))
+        try:
+            with PRFusionClient(server.url, server.token, timeout=300) as client:
+                client.wait_ready(timeout=300)
+                info = client.info()
+                enroll = measure_enroll(client, db_frames, metas, args.batch)
+                measure_queries(server.url, server.token, query_frames[:2], 1, 2)  # warm-up
+                results = [
+                    measure_queries(server.url, server.token, query_frames, c, max(args.queries, 2 * c))
+                    for c in tqdm(levels, desc="query levels", file=sys.stderr)
+                ]
+        finally:
+            server.stop()
+    by_clients = {r["clients"]: r for r in results}
+    ratio = None
+    if 1 in by_clients and max(levels) in by_clients and by_clients[1]["throughput_qps"]:
+        ratio = round(by_clients[max(levels)]["throughput_qps"] / by_clients[1]["throughput_qps"], 2)
+    return {
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, no GPU",
+        "model": info["model"],
+        "checkpoint_sha256": info["checkpoint_sha256"][:16],
+        "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped default",
+        "index": f"{info.get('index_backend')}/{info.get('index_type')}",
+        "points_per_frame": int(np.mean([len(f.points) // 16 for f in query_frames])),
+        "batch_enroll": enroll,
+        "queries": results,
+        f"throughput_ratio_{max(levels)}_vs_1": ratio,
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    report = run(args)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"model {report['model']} ({report['checkpoint']}), index {report['index']}, {report['machine']}")
+    enroll = report["batch_enroll"]
+    print(
+        f"batch enroll: {enroll['frames']} frames in batches of {enroll['batch']}: "
+        f"{enroll['frames_per_s']} frames/s"
+    )
+    print(f"{'clients':>8} {'p50 ms':>9} {'p99 ms':>9} {'queries/s':>10} {'errors':>7}")
+    for row in report["queries"]:
+        print(
+            f"{row['clients']:>8} {row['p50_ms']:>9} {row['p99_ms']:>9} "
+            f"{row['throughput_qps']:>10} {row['errors']:>7}"
+        )
+    key = next(k for k in report if k.startswith("throughput_ratio"))
+    print(f"throughput ratio ({key.removeprefix('throughput_ratio_')}): {report[key]}")
+    return 0

@@ -1,0 +1,197 @@
+"""Pieces of the service tested on their own: settings, keys, decoding, the micro-batching queue, CLI."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import stat
+import threading
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+
+from service.auth import KeyRing
+from service.cli import main as serve_main
+from service.decode import Limits, decode_image, decode_points, image_size_from_header
+from service.demo import ensure_dev_keys
+from service.inference import InferenceQueue
+from service.problems import Problem
+from service.settings import Settings, is_loopback_host, parse_keys
+
+
+def test_parse_keys_and_errors():
+    table = parse_keys("reader:r1, operator:o1\n# comment\nadmin:a1  # trailing\nreader:r2")
+    assert table == {"r1": "reader", "o1": "operator", "a1": "admin", "r2": "reader"}
+    with pytest.raises(ValueError, match="role one of"):
+        parse_keys("root:x")
+    with pytest.raises(ValueError, match="role:TOKEN"):
+        parse_keys("justatoken")
+
+
+def test_settings_from_env(monkeypatch, tmp_path):
+    monkeypatch.setenv("PRFUSION_API_KEYS", "reader:abc")
+    monkeypatch.setenv("PRFUSION_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("PRFUSION_MAX_POINTS", "1000")
+    settings = Settings()
+    assert settings.data_dir == tmp_path and settings.max_points == 1000
+    assert settings.key_table() == {"abc": "reader"}
+    assert "abc" not in repr(settings)
+    keys_file = tmp_path / "keys"
+    keys_file.write_text("admin:zzz\n")
+    assert Settings(keys_file=keys_file).key_table() == {"abc": "reader", "zzz": "admin"}
+
+
+def test_keyring_roles():
+    ring = KeyRing({"t-read": "reader", "t-admin": "admin"})
+    assert ring.role_of("t-admin") == "admin" and ring.role_of("t-read") == "reader"
+    assert ring.role_of("t-rea") is None and ring.role_of("") is None
+    assert not KeyRing({}).enabled
+
+
+def test_loopback_hosts():
+    assert is_loopback_host("127.0.0.1") and is_loopback_host("::1") and is_loopback_host("localhost")
+    assert not is_loopback_host("0.0.0.0") and not is_loopback_host("10.0.0.5")
+
+
+def test_serve_refuses_public_host_without_keys(monkeypatch, capsys, tmp_path):
+    monkeypatch.delenv("PRFUSION_API_KEYS", raising=False)
+    args = argparse.Namespace(
+        host="0.0.0.0", port=0, data_dir=tmp_path, checkpoint=None, keys_file=None, log_level=None, demo=False
+    )
+    assert serve_main(args) == 2
+    assert "refusing to bind 0.0.0.0 without API keys" in capsys.readouterr().err
+
+
+def test_dev_keys_are_private_and_reused(tmp_path):
+    path = tmp_path / "var" / "keys"
+    tokens, created = ensure_dev_keys(path)
+    assert created and set(tokens) == {"reader", "operator", "admin"}
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    again, created_again = ensure_dev_keys(path)
+    assert again == tokens and not created_again
+    assert len(set(tokens.values())) == 3
+
+
+def test_image_header_sizes():
+    image = np.zeros((37, 53, 3), np.uint8)
+    for ext in (".png", ".jpg"):
+        data = cv2.imencode(ext, image)[1].tobytes()
+        assert image_size_from_header(data) == (53, 37)
+    decoded = decode_image(
+        cv2.imencode(".png", np.dstack([np.full((20, 20), v, np.uint8) for v in (1, 2, 3)]))[1].tobytes(),
+        Limits(),
+    )
+    assert decoded[0, 0].tolist() == [3, 2, 1]  # BGR file -> RGB array
+    with pytest.raises(Problem, match="exceeds"):
+        decode_image(cv2.imencode(".png", image)[1].tobytes(), Limits(max_image_side=40, min_image_side=1))
+
+
+def _cloud(n: int = 200) -> np.ndarray:
+    return np.random.default_rng(1).normal(size=(n, 4)).astype(np.float32)
+
+
+def test_points_formats_agree(tmp_path):
+    import open3d as o3d
+
+    cloud = _cloud()
+    limits = Limits()
+    from_bin, _ = decode_points(cloud.tobytes(), "a.bin", limits)
+    buffer = io.BytesIO()
+    np.save(buffer, cloud.astype(np.float64))
+    from_npy, _ = decode_points(buffer.getvalue(), "a.npy", limits)
+    np.testing.assert_allclose(from_npy, from_bin)
+    tensor_cloud = o3d.t.geometry.PointCloud()
+    tensor_cloud.point.positions = o3d.core.Tensor(cloud[:, :3])
+    tensor_cloud.point.intensity = o3d.core.Tensor(cloud[:, 3:])
+    for suffix in (".pcd", ".ply"):
+        path = tmp_path / f"c{suffix}"
+        o3d.t.io.write_point_cloud(str(path), tensor_cloud)
+        decoded, _ = decode_points(path.read_bytes(), None, limits)
+        np.testing.assert_allclose(decoded, cloud, atol=1e-6)
+
+
+def test_non_finite_rows_are_dropped():
+    cloud = _cloud(100)
+    cloud[[3, 50], 1] = np.nan
+    cloud[7, 3] = np.inf
+    points, dropped = decode_points(cloud.tobytes(), "a.bin", Limits())
+    assert dropped == 3 and len(points) == 97
+    np.testing.assert_array_equal(points[3], cloud[4])
+
+
+def test_micro_batching_collects_concurrent_requests():
+    sizes: list[int] = []
+    gate = threading.Event()
+
+    def embed(images, points, calibs):
+        gate.wait(5)
+        sizes.append(len(images))
+        return np.stack([np.full(4, float(p[0, 0]), np.float32) for p in points])
+
+    queue = InferenceQueue(embed, max_batch=8, max_wait_ms=200, workers=1)
+    queue.start()
+    try:
+        frames = [(np.zeros((2, 2, 3), np.uint8), np.full((1, 4), i, np.float32), None) for i in range(8)]
+        futures = [queue.submit(*f) for f in frames]
+        gate.set()
+        results = [f.result(timeout=10) for f in futures]
+    finally:
+        queue.stop()
+    assert sizes == [8]
+    assert [r[0] for r in results] == [float(i) for i in range(8)]  # each caller gets its own row
+
+
+def test_one_bad_frame_does_not_fail_its_batch():
+    def embed(images, points, calibs):
+        if any(p[0, 0] < 0 for p in points):
+            raise ValueError("negative marker")
+        return np.stack([np.full(2, float(p[0, 0]), np.float32) for p in points])
+
+    queue = InferenceQueue(embed, max_batch=4, max_wait_ms=100)
+    queue.start()
+
+    async def run():
+        async def one(value):
+            return await queue.embed(np.zeros((2, 2, 3), np.uint8), np.full((1, 4), value, np.float32), None)
+
+        return await asyncio.gather(one(1.0), one(-1.0), one(3.0), return_exceptions=True)
+
+    try:
+        good, bad, other = asyncio.run(run())
+    finally:
+        queue.stop()
+    assert good[0] == 1.0 and other[0] == 3.0
+    assert isinstance(bad, ValueError)
+
+
+def test_metrics_refused_to_remote_clients(tmp_path):
+    from service.app import create_app
+
+    app = create_app(Settings(data_dir=tmp_path))
+    transport = httpx.ASGITransport(app=app, client=("10.1.2.3", 5555))
+
+    async def fetch():
+        async with httpx.AsyncClient(transport=transport, base_url="http://service") as client:
+            return await client.get("/metrics")
+
+    response = asyncio.run(fetch())
+    assert response.status_code == 403
+    assert response.headers["content-type"] == "application/problem+json"
+
+
+def test_not_ready_is_503(tmp_path):
+    from service.app import create_app
+
+    app = create_app(Settings(data_dir=tmp_path))  # lifespan not run: nothing loaded
+
+    async def fetch():
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://service") as client:
+            return await client.get("/readyz"), await client.get("/v1/info")
+
+    ready, info = asyncio.run(fetch())
+    assert ready.status_code == 503 and info.status_code == 503
+    assert ready.json()["type"].endswith("not-ready")
