@@ -214,13 +214,9 @@ def degrade_image(linear_rgb: np.ndarray, cond: Condition, rng: np.random.Genera
         overlay = cv2.GaussianBlur(overlay, (3, 3), 0)
         img = img * (1 - overlay[..., None]) + 0.97 * overlay[..., None]
     if cond.shot_noise:
-        img = (
-            img
-            + rng.normal(0.0, 1.0, img.shape).astype(np.float32)
-            * np.sqrt(np.clip(img, 0, None))
-            * cond.shot_noise
-        )
-    img = img + rng.normal(0.0, cond.noise_sigma, img.shape).astype(np.float32)
+        shot = rng.standard_normal(img.shape, dtype=np.float32) * np.sqrt(np.clip(img, 0, None))
+        img = img + shot * np.float32(cond.shot_noise)
+    img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(cond.noise_sigma)
     return tone_map(img)
 
 

@@ -21,7 +21,10 @@ from synth.rig import SYNTHTOWN_CALIBRATION
 from synth.town import STYLES
 
 SHADOW_EPS_M = 0.03
-MAX_LAMPS = 10  # street lights shaded per frame (the nearest ones)
+MAX_LAMPS = 6  # street lights shaded per frame (the nearest ones)
+LAMP_REACH_M = 35.0  # farther street lights add too little to shade
+HEADLIGHT_COLOUR = np.array([1.0, 0.97, 0.9], np.float32)
+STREET_LIGHT_COLOUR = np.array([1.0, 0.8, 0.5], np.float32)
 
 _STYLE_TABLE = np.array(
     [
@@ -105,7 +108,7 @@ def dot(v: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 def linear(display_rgb) -> np.ndarray:
     """Display (sRGB-like, gamma 2.2) colour → linear light, so palettes can be written as seen."""
-    return np.asarray(display_rgb, dtype=np.float64) ** 2.2
+    return np.asarray(display_rgb, dtype=np.float32) ** np.float32(2.2)
 
 
 def _hash01(*ints: np.ndarray) -> np.ndarray:
@@ -142,8 +145,10 @@ class Renderer:
             o3d.core.Tensor(np.ascontiguousarray(mesh.vertices, np.float32)),
             o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, np.uint32)),
         )
-        self._cam_origin, self._cam_dirs = camera_rays_lidar_frame(calib)
-        self._lidar_dirs = self.lidar.directions()
+        self._cam_origin, cam_dirs = camera_rays_lidar_frame(calib)
+        self._cam_dirs = cam_dirs.astype(np.float32)  # float32 halves the shading cost
+        self._lidar_dirs = self.lidar.directions().astype(np.float32)
+        self.cast(np.zeros(3), self._lidar_dirs[:1])  # builds the BVH now, not racily in worker threads
 
     # --- ray casting ---------------------------------------------------------------------------
 
@@ -153,10 +158,10 @@ class Renderer:
         rays[:, :3] = origin
         rays[:, 3:] = dirs
         out = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
-        t = out["t_hit"].numpy().astype(np.float64)
+        t = out["t_hit"].numpy()
         prim = out["primitive_ids"].numpy().astype(np.int64)
         prim[~np.isfinite(t)] = -1
-        normal = out["primitive_normals"].numpy().astype(np.float64)
+        normal = out["primitive_normals"].numpy()
         flip = np.einsum("ij,ij->i", normal, dirs) > 0
         normal[flip] *= -1
         return Hits(origin=np.asarray(origin, np.float64), dirs=dirs, t=t, prim=prim, normal=normal)
@@ -171,11 +176,11 @@ class Renderer:
 
     def camera_hits(self, pose: np.ndarray) -> Hits:
         R, t = pose_rotation(pose[3]), np.asarray(pose[:3], np.float64)
-        return self.cast(R @ self._cam_origin + t, rotate(self._cam_dirs, R))
+        return self.cast(R @ self._cam_origin + t, rotate(self._cam_dirs, R.astype(np.float32)))
 
     def lidar_hits(self, pose: np.ndarray) -> Hits:
         R, t = pose_rotation(pose[3]), np.asarray(pose[:3], np.float64)
-        return self.cast(t, rotate(self._lidar_dirs, R))
+        return self.cast(t, rotate(self._lidar_dirs, R.astype(np.float32)))
 
     # --- sensors ------------------------------------------------------------------------------
 
@@ -200,13 +205,13 @@ class Renderer:
 
     def shade(self, hits: Hits, pose: np.ndarray, cond: Condition) -> np.ndarray:
         """Linear RGB per ray (N×3)."""
-        colour = np.empty((len(hits.t), 3), np.float64)
+        colour = np.empty((len(hits.t), 3), np.float32)
         hit = hits.hit
         colour[~hit] = self.sky(hits.dirs[~hit], hits.origin, cond)
         if not hit.any():
             return colour
         idx = np.flatnonzero(hit)
-        p = hits.origin + hits.dirs[idx] * hits.t[idx, None]
+        p = hits.origin.astype(np.float32) + hits.dirs[idx] * hits.t[idx, None]
         n, prim = hits.normal[idx], hits.prim[idx]
         material = self.mesh.material[prim]
         albedo, emissive = self.surface(p, n, prim, material, cond)
@@ -251,7 +256,7 @@ class Renderer:
 
     def surface(self, p, n, prim, material, cond: Condition) -> tuple[np.ndarray, np.ndarray]:
         """Per-hit albedo with procedural texture, and emitted light (lit windows, lamps)."""
-        albedo = self.mesh.albedo[prim].astype(np.float64)  # display colours; linearised at the end
+        albedo = self.mesh.albedo[prim]  # display colours (float32); linearised at the end
         emissive = np.zeros_like(albedo)
         cell = np.floor(p * 2.0)
         grain = _hash01(cell[:, 0], cell[:, 1], cell[:, 2])
@@ -308,27 +313,24 @@ class Renderer:
         return linear(albedo), emissive
 
     def night_lights(self, p: np.ndarray, n: np.ndarray, pose: np.ndarray) -> np.ndarray:
-        """Headlight cone from the vehicle and warm pools under the nearest street lights."""
+        """Headlight cones from the vehicle and warm pools under the nearest street lights."""
         R, t = pose_rotation(pose[3]), np.asarray(pose[:3], np.float64)
-        forward = R[:, 0]
+        beam_axis = (R[:, 0] + np.array([0.0, 0.0, -0.08])).astype(np.float32)
         light = np.zeros_like(p)
-        for side in (-0.7, 0.7):
-            src = R @ np.array([2.0, side, -1.1]) + t
-            to = src - p
-            d = np.linalg.norm(to, axis=1)
-            lvec = to / d[:, None]
-            cone = np.clip((-dot(lvec, forward + np.array([0, 0, -0.08])) - 0.82) / 0.12, 0, 1)
-            light += (1.6 * cone * np.clip(np.einsum("ij,ij->i", n, lvec), 0, None) / (1 + (d / 9.0) ** 2))[
-                :, None
-            ] * np.array([1.0, 0.97, 0.9])
+        sources = [(R @ np.array([2.0, side, -1.1]) + t, "headlight") for side in (-0.7, 0.7)]
         if len(self.lamps):
             dist = np.linalg.norm(self.lamps[:, :2] - t[:2], axis=1)
-            for lamp in self.lamps[np.argsort(dist)[:MAX_LAMPS]]:
-                to = lamp - p
-                d = np.linalg.norm(to, axis=1)
-                lvec = to / d[:, None]
+            nearest = np.argsort(dist)[:MAX_LAMPS]
+            sources += [(lamp, "street") for lamp in self.lamps[nearest[dist[nearest] < LAMP_REACH_M]]]
+        for src, kind in sources:
+            to = src.astype(np.float32) - p
+            d = np.sqrt(np.einsum("ij,ij->i", to, to))
+            lvec = to / d[:, None]
+            facing = np.clip(np.einsum("ij,ij->i", n, lvec), 0, None)
+            if kind == "headlight":
+                cone = np.clip((-dot(lvec, beam_axis) - 0.82) / 0.12, 0, 1)
+                light += (1.6 * cone * facing / (1 + (d / 9.0) ** 2))[:, None] * HEADLIGHT_COLOUR
+            else:
                 down = np.clip((lvec[:, 2] - 0.25) / 0.5, 0, 1)  # light falls below the head
-                light += (
-                    1.2 * down * np.clip(np.einsum("ij,ij->i", n, lvec), 0, None) / (1 + (d / 3.5) ** 2)
-                )[:, None] * np.array([1.0, 0.8, 0.5])
+                light += (1.2 * down * facing / (1 + (d / 3.5) ** 2))[:, None] * STREET_LIGHT_COLOUR
         return light
