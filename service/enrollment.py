@@ -10,6 +10,8 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 
+import numpy as np
+
 from index.types import ConflictError, PlaceRecord
 from service.decode import DecodedFrame
 from service.frames import RigChoice, choose_rig
@@ -77,13 +79,21 @@ async def enroll(state: ServiceState, inputs: list[EnrollInput], replace: bool =
         descriptors = await state.inference.embed_many(
             [(inputs[i].frame.image, inputs[i].frame.points, choices[i].calib) for i in pending]
         )
+        for i, descriptor in zip(pending, descriptors, strict=True):
+            if not np.all(np.isfinite(descriptor)):
+                raise Problem(
+                    422, "model-output", f"frame {i}: the model gave a non-finite descriptor for it"
+                )
         records = [
             _record(place_ids[i], inputs[i], choices[i], descriptor)
             for i, descriptor in zip(pending, descriptors, strict=True)
         ]
-        outcomes = await state.in_store(
-            state.store.add, records, replace, checkpoint_sha256=state.embedder.checkpoint_sha256
-        )
+        try:
+            outcomes = await state.in_store(
+                state.store.add, records, replace, checkpoint_sha256=state.embedder.checkpoint_sha256
+            )
+        except ValueError as err:  # a record the store refuses is a request problem, never a 5xx
+            raise Problem(422, "invalid-place", str(err)) from err
         for i, outcome in zip(pending, outcomes, strict=True):
             results[i] = EnrollResult(outcome.place, outcome.status, choices[i].lfm)
         await state.refresh_places()

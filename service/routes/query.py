@@ -41,6 +41,12 @@ async def _rig(state: ServiceState, meta: QueryMeta, frame: DecodedFrame) -> Rig
     return choose_rig(meta.rig_id, stored, frame, state.embedder.uses_calibration)
 
 
+def _finite(descriptor: np.ndarray) -> np.ndarray:
+    if not np.all(np.isfinite(descriptor)):
+        raise Problem(422, "model-output", "the model gave a non-finite descriptor for this frame")
+    return descriptor
+
+
 def _check_dim(state: ServiceState, descriptors: np.ndarray) -> None:
     dim = state.embedder.descriptor_dim
     if descriptors.shape[1] != dim:
@@ -110,7 +116,7 @@ async def query(
     frame = await read_frame(image, points, state.limits)
     rig = await _rig(state, parsed, frame)
     decoded = time.perf_counter()
-    descriptor = await state.inference.embed(frame.image, frame.points, rig.calib)
+    descriptor = _finite(await state.inference.embed(frame.image, frame.points, rig.calib))
     embedded = time.perf_counter()
     [results] = await search(state, descriptor[None, :], [parsed.k], [parsed.section])
     done = time.perf_counter()
@@ -160,7 +166,9 @@ async def query_batch(
         [(f.image, f.points, r.calib) for f, r in zip(frames, rigs, strict=True)]
     )
     embedded = time.perf_counter()
-    results = await search(state, np.stack(descriptors), [m.k for m in metas], [m.section for m in metas])
+    results = await search(
+        state, np.stack([_finite(d) for d in descriptors]), [m.k for m in metas], [m.section for m in metas]
+    )
     done = time.perf_counter()
     return BatchQueryResponse(
         queries=[
@@ -220,7 +228,7 @@ async def descriptors(
     parsed = parse_meta(meta, QueryMeta)
     frame = await read_frame(image, points, state.limits)
     rig = await _rig(state, parsed, frame)
-    descriptor = await state.inference.embed(frame.image, frame.points, rig.calib)
+    descriptor = _finite(await state.inference.embed(frame.image, frame.points, rig.calib))
     return DescriptorResponse(
         descriptor=[float(v) for v in descriptor],
         dim=int(descriptor.shape[0]),
