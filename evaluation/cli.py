@@ -37,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="report directory (report.json, .md, PNGs)")
     parser.add_argument("--k", type=int, default=25, help="results per query (default 25)")
     parser.add_argument("--batch-size", type=int, default=32, help="frames per batch request (≤ 64)")
+    parser.add_argument(
+        "--max-batch-mib", type=float, default=24.0, help="upload size of one batch request (default 24 MiB)"
+    )
     parser.add_argument("--section", help="map section to enroll into (default: the dataset's name)")
     parser.add_argument("--robustness", action="store_true", help="also run the noise / extrinsic sweeps")
     parser.add_argument(
@@ -65,6 +68,7 @@ def main(args: argparse.Namespace) -> int:
         out=args.out,
         k=args.k,
         batch_size=args.batch_size,
+        max_batch_bytes=int(args.max_batch_mib * 2**20),
         section=args.section,
         robustness=args.robustness,
         noise_alphas=args.noise_alphas,

@@ -29,6 +29,7 @@ from synth.frame import Dataset, Run
 from synth.readers.synthtown import read_synthtown
 
 MAX_BATCH = 64
+MAX_BATCH_BYTES = 24 * 2**20  # below the service's default 32 MiB body limit
 CACHE_NAME = "queries.partial.jsonl"
 NOISE_ALPHAS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.5)
 EXTRINSIC_GRID = ((0.0, 0.0), (0.05, 0.5), (0.1, 1.0), (0.2, 2.0), (0.5, 5.0), (1.0, 10.0))  # (m, °)
@@ -53,6 +54,7 @@ class EvalOptions:
     robustness_stride: int = 1  # query every n-th frame in the sweeps (they cost one pass each)
     seed: int = 0
     timeout_s: float = 300.0
+    max_batch_bytes: int = MAX_BATCH_BYTES
     progress: bool = True
     command: str = ""
     transport: Any = field(default=None, repr=False)  # an httpx transport, for tests
@@ -120,9 +122,28 @@ def database_records(dataset: Dataset, section: str) -> list[dict[str, Any]]:
     return records
 
 
-def _batches(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
-    for start in range(0, len(items), size):
-        yield items[start : start + size]
+def payload_batches(
+    items: Sequence[Any], make: Callable[[Any], FramePayload], max_count: int, max_bytes: int
+) -> Iterator[tuple[list[Any], list[FramePayload]]]:
+    """Group ``items`` into requests of at most ``max_count`` frames and about ``max_bytes`` of upload.
+
+    Real scans (a KITTI frame is ~3 MB) would push a 32-frame batch past the server's 32 MiB body
+    limit; a frame bigger than the limit on its own is sent alone and the server's 413 says so.
+    """
+    batch: list[Any] = []
+    payloads: list[FramePayload] = []
+    size = 0
+    for item in items:
+        payload = make(item)
+        nbytes = len(payload.image) + len(payload.points) + 1024  # + multipart headers and meta
+        if batch and (len(batch) >= max_count or size + nbytes > max_bytes):
+            yield batch, payloads
+            batch, payloads, size = [], [], 0
+        batch.append(item)
+        payloads.append(payload)
+        size += nbytes
+    if batch:
+        yield batch, payloads
 
 
 def _payload(run: Run, index: int, perturb: ImagePerturbation | None = None) -> FramePayload:
@@ -146,6 +167,7 @@ def enroll_database(
     rig_id: str | None,
     batch_size: int,
     progress: bool,
+    max_batch_bytes: int = MAX_BATCH_BYTES,
 ) -> dict[str, Any]:
     """Batch-enroll every database frame the server does not hold yet; returns counts and timing."""
     records = database_records(dataset, section)
@@ -155,8 +177,10 @@ def enroll_database(
     runs = {run.name: run for run in dataset.database_runs}
     started = time.perf_counter()
     bar = tqdm(total=len(todo), desc=f"enroll {section}", unit="frame", disable=not progress)
-    for batch in _batches(todo, batch_size):
-        frames = [_payload(runs[r["run"]], r["index"]) for r in batch]
+    batches = payload_batches(
+        todo, lambda r: _payload(runs[r["run"]], r["index"]), batch_size, max_batch_bytes
+    )
+    for batch, frames in batches:
         metas = []
         for r in batch:
             meta = {k: r[k] for k in ("place_id", "x", "y", "z", "yaw")}
@@ -240,6 +264,7 @@ def query_pass(
     stride: int = 1,
     perturb: ImagePerturbation | None = None,
     progress: bool = True,
+    max_batch_bytes: int = MAX_BATCH_BYTES,
 ) -> tuple[list[dict[str, Any]], float, int]:
     """Query every ``stride``-th frame of every query run; returns (records, seconds, frames sent)."""
     todo: list[tuple[Run, int]] = []
@@ -251,10 +276,9 @@ def query_pass(
         ]
     started, sent = time.perf_counter(), 0
     bar = tqdm(total=len(todo), desc=f"query {pass_name}", unit="frame", disable=not progress)
-    for batch in _batches(todo, batch_size):
-        answers = client.query_batch(
-            [_payload(run, i, perturb) for run, i in batch], k=k, section=section, rig_id=rig_id
-        )
+    batches = payload_batches(todo, lambda item: _payload(*item, perturb), batch_size, max_batch_bytes)
+    for batch, frames in batches:
+        answers = client.query_batch(frames, k=k, section=section, rig_id=rig_id)
         cache.put_many(
             pass_name, [_answer_record(run, i, a) for (run, i), a in zip(batch, answers, strict=True)]
         )
@@ -310,7 +334,9 @@ def run_evaluation(options: EvalOptions) -> dict[str, Any]:
         client.wait_ready(timeout=options.timeout_s)
         info = client.info()
         rig_id = register_rig(client, safe_name(f"{section}-rig"), dataset.calib)
-        enrollment = enroll_database(client, dataset, section, rig_id, batch_size, options.progress)
+        enrollment = enroll_database(
+            client, dataset, section, rig_id, batch_size, options.progress, options.max_batch_bytes
+        )
         queries, seconds, sent = query_pass(
             client,
             dataset,
@@ -321,6 +347,7 @@ def run_evaluation(options: EvalOptions) -> dict[str, Any]:
             cache=cache,
             rig_id=rig_id,
             progress=options.progress,
+            max_batch_bytes=options.max_batch_bytes,
         )
         database = database_records(dataset, section)
         report = summarize(database, queries, curve_n=min(CURVE_N, options.k))
@@ -392,6 +419,7 @@ def _robustness(
         "section": section,
         "k": options.k,
         "batch_size": batch_size,
+        "max_batch_bytes": options.max_batch_bytes,
         "cache": cache,
         "stride": stride,
         "progress": options.progress,

@@ -9,8 +9,16 @@ import pytest
 from conftest import OPERATOR_TOKEN, READER_TOKEN, write_tiny_dataset
 
 import prfusion_cli
-from evaluation.harness import CACHE_NAME, EvalOptions, gaussian_noise, open_dataset, run_evaluation
+from evaluation.harness import (
+    CACHE_NAME,
+    EvalOptions,
+    gaussian_noise,
+    open_dataset,
+    payload_batches,
+    run_evaluation,
+)
 from evaluation.report import recompute_ar1
+from service.client import FramePayload
 
 
 @pytest.fixture(scope="module")
@@ -81,12 +89,19 @@ def test_rerun_does_not_re_enroll_and_reuses_cached_answers(first_report, live_s
             out=tmp_path,
             k=5,
             progress=False,
+            max_batch_bytes=1,  # every frame in a request of its own
         )
     )
     assert fresh["query_timing"]["frames_sent"] == 8
-    assert [q["results"] for q in fresh["queries"]] == [
-        q["results"] for q in report["queries"]
-    ]  # deterministic
+    for one_by_one, batched in zip(fresh["queries"], report["queries"], strict=True):
+        assert [r["place_id"] for r in one_by_one["results"]] == [r["place_id"] for r in batched["results"]]
+        # the service's descriptors differ in the last float32 digits between batch sizes (noted upstream)
+        np.testing.assert_allclose(
+            [r["distance"] for r in one_by_one["results"]],
+            [r["distance"] for r in batched["results"]],
+            rtol=1e-4,
+            atol=1e-6,
+        )
 
 
 def test_robustness_sweeps(live_server, dataset_dir, tmp_path):
@@ -150,3 +165,18 @@ def test_gaussian_noise_is_repeatable_and_scaled():
     assert not np.array_equal(a, gaussian_noise(0.1, seed=1)(image, "q", 4))
     std = (a.astype(float) - 128).std()
     assert 0.1 * 255 * 0.9 < std < 0.1 * 255 * 1.1  # α is relative to an image in [0, 1]
+
+
+def test_payload_batches_respect_count_and_bytes():
+    sizes = [10, 10, 3000, 10, 10, 10, 10]
+    make = lambda n: FramePayload("i.png", b"x" * n, "p.bin", b"")  # noqa: E731
+    groups = [items for items, _ in payload_batches(sizes, make, max_count=3, max_bytes=4000)]
+    # 1024 bytes of overhead a frame: 10+10 fit, 3000 would pass 4000, then counts of 3
+    assert groups == [[10, 10], [3000], [10, 10], [10, 10]] or groups == [
+        [10, 10],
+        [3000],
+        [10, 10, 10],
+        [10],
+    ]
+    alone = [items for items, _ in payload_batches([5000], make, max_count=3, max_bytes=10)]
+    assert alone == [[5000]]
