@@ -201,3 +201,18 @@ def test_nearest_indices_prefers_the_earlier_on_ties():
     index, gap = nearest_indices(np.array([0, 10, 20]), np.array([-5, 5, 14, 16, 30]))
     assert index.tolist() == [0, 0, 1, 2, 2]
     assert gap.tolist() == [5, 5, 4, 4, 10]
+
+
+# ------------------------------------------------------------------------- layout detection (eval)
+def test_open_dataset_detects_each_real_layout(tmp_path):
+    from evaluation.harness import open_dataset
+
+    write_kitti(tmp_path / "kitti", n=4, dt=60.0)
+    write_oxford(tmp_path / "bench")
+    write_boreas(tmp_path / "boreas", n=3)
+    kitti = open_dataset(tmp_path / "kitti")
+    assert kitti.meta["source"] == "kitti-odometry" and [r.role for r in kitti.runs] == ["database", "query"]
+    assert open_dataset(tmp_path / "kitti" / "sequences" / "00").name == "kitti-00"
+    assert open_dataset(tmp_path / "bench").meta["source"] == "oxford-pointnetvlad"
+    assert open_dataset(tmp_path / "bench" / "oxford").calib is None
+    assert open_dataset(tmp_path / "boreas").meta["source"] == "boreas"
