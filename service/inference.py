@@ -2,8 +2,12 @@
 
 Requests put (image, points, calibration) items on a queue and await a future. A worker takes the
 first item, then keeps collecting until it holds ``max_batch`` items or ``max_wait_ms`` has passed,
-and runs a single ``embed`` call for all of them, so concurrent clients share forward passes and
+and runs a single forward pass for all of them, so concurrent clients share forward passes and
 throughput grows with concurrency while a lone client waits at most ``max_wait_ms`` extra.
+
+With ``prepare`` + ``embed_prepared`` (the Embedder has both), per-frame preprocessing (voxelising,
+projecting, resizing) runs in the request's thread-pool thread instead of the model's worker, so it
+overlaps with the forward pass of the previous batch rather than queueing behind it.
 """
 
 from __future__ import annotations
@@ -16,8 +20,10 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from starlette.concurrency import run_in_threadpool
 
 from model.geometry import Calibration
 
@@ -26,9 +32,7 @@ log = logging.getLogger("prfusion.service")
 
 @dataclass
 class EmbedItem:
-    image: np.ndarray
-    points: np.ndarray
-    calib: Calibration | None
+    frame: Any  # (image, points, calib), or what ``prepare`` made of it
     future: Future = field(default_factory=Future)
 
 
@@ -44,10 +48,18 @@ class InferenceQueue:
         max_wait_ms: float = 4.0,
         workers: int = 1,
         on_batch: Callable[[int, float], None] | None = None,
+        prepare: Callable[[np.ndarray, np.ndarray, Calibration | None], Any] | None = None,
+        embed_prepared: Callable[[Sequence[Any]], np.ndarray] | None = None,
     ) -> None:
         if max_batch < 1 or workers < 1:
             raise ValueError("max_batch and workers must be at least 1")
-        self._embed = embed
+        if (prepare is None) != (embed_prepared is None):
+            raise ValueError("give both prepare and embed_prepared, or neither")
+        self._prepare = prepare
+        if embed_prepared is not None:
+            self._run_batch = embed_prepared
+        else:
+            self._run_batch = lambda frames: embed(*(list(column) for column in zip(*frames, strict=True)))
         self.max_batch = max_batch
         self.max_wait_s = max_wait_ms / 1000.0
         self._queue: queue.Queue[EmbedItem | None] = queue.Queue()
@@ -75,19 +87,31 @@ class InferenceQueue:
         self._started = False
 
     def submit(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> Future:
+        """Queue one frame (preparing it here, in the caller's thread, when a ``prepare`` is set)."""
+        frame = (image, points, calib) if self._prepare is None else self._prepare(image, points, calib)
+        return self._submit_prepared(frame)
+
+    def _submit_prepared(self, frame: Any) -> Future:
         if not self._started:
             raise RuntimeError("the inference queue is not running")
-        item = EmbedItem(image, points, calib)
+        item = EmbedItem(frame)
         self._queue.put(item)
         return item.future
 
+    async def _prepared(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> Any:
+        if self._prepare is None:
+            return (image, points, calib)
+        return await run_in_threadpool(self._prepare, image, points, calib)
+
     async def embed(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> np.ndarray:
-        return await asyncio.wrap_future(self.submit(image, points, calib))
+        frame = await self._prepared(image, points, calib)
+        return await asyncio.wrap_future(self._submit_prepared(frame))
 
     async def embed_many(
         self, frames: Sequence[tuple[np.ndarray, np.ndarray, Calibration | None]]
     ) -> list[np.ndarray]:
-        futures = [asyncio.wrap_future(self.submit(*frame)) for frame in frames]
+        prepared = await asyncio.gather(*(self._prepared(*frame) for frame in frames))
+        futures = [asyncio.wrap_future(self._submit_prepared(frame)) for frame in prepared]
         return list(await asyncio.gather(*futures))
 
     # -- worker side ------------------------------------------------------------------------------
@@ -122,7 +146,7 @@ class InferenceQueue:
             return
         started = time.perf_counter()
         try:
-            out = self._embed([i.image for i in batch], [i.points for i in batch], [i.calib for i in batch])
+            out = self._run_batch([item.frame for item in batch])
             descriptors = np.asarray(out, dtype=np.float32)
             if descriptors.shape[0] != len(batch):
                 raise RuntimeError(
@@ -145,9 +169,7 @@ class InferenceQueue:
     def _process_single(self, item: EmbedItem) -> None:
         started = time.perf_counter()
         try:
-            descriptor = np.asarray(self._embed([item.image], [item.points], [item.calib]), dtype=np.float32)[
-                0
-            ]
+            descriptor = np.asarray(self._run_batch([item.frame]), dtype=np.float32)[0]
         except Exception as err:
             item.future.set_exception(err)
             return

@@ -101,12 +101,15 @@ class ServiceState:
             store = self.store_pool.submit(self._store_factory, self.settings, embedder).result()
             self.embedder, self.store = embedder, store
             batch = max(1, min(self.settings.micro_batch_size, int(getattr(embedder, "max_batch", 64) or 64)))
+            staged = hasattr(embedder, "prepare") and hasattr(embedder, "embed_prepared")
             self.inference = InferenceQueue(
                 embedder.embed,
                 max_batch=batch,
                 max_wait_ms=self.settings.micro_batch_wait_ms,
                 workers=self.settings.workers,
                 on_batch=self.metrics.observe_batch,
+                prepare=embedder.prepare if staged else None,
+                embed_prepared=embedder.embed_prepared if staged else None,
             )
             self.inference.start()
             if self._on_ready is not None:

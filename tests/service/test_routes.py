@@ -235,3 +235,18 @@ def test_unknown_route_and_method_are_problems(http):
     wrong = http.put("/v1/query", headers=auth("reader"))
     assert wrong.status_code == 405
     assert wrong.headers["content-type"] == "application/problem+json"
+
+
+def test_service_descriptor_equals_the_model_on_the_same_frame(reader, tiny_checkpoint):
+    import cv2
+
+    from model.embedder import Embedder
+
+    image_bytes, points_bytes = synthetic_frame(777)
+    image = cv2.imdecode(np.frombuffer(image_bytes, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    points = np.frombuffer(points_bytes, np.float32).reshape(-1, 4)
+    embedder = Embedder.load(tiny_checkpoint)
+    direct = embedder.embed([np.ascontiguousarray(image)], [points], [SYNTHTOWN_CALIBRATION])[0]
+    np.testing.assert_allclose(reader.descriptor(image_bytes, points_bytes), direct, atol=1e-5)
+    no_lfm = embedder.embed([np.ascontiguousarray(image)], [points], [None])[0]
+    assert not np.allclose(direct, no_lfm, atol=1e-5)  # the default rig really fed the model
