@@ -266,7 +266,11 @@ def query_pass(
     progress: bool = True,
     max_batch_bytes: int = MAX_BATCH_BYTES,
 ) -> tuple[list[dict[str, Any]], float, int]:
-    """Query every ``stride``-th frame of every query run; returns (records, seconds, frames sent)."""
+    """Query every ``stride``-th frame of every query run; returns (records, seconds, frames sent).
+
+    Cached answers are keyed by the pass and everything that changes an answer (k, section, rig).
+    """
+    pass_name = f"{pass_name}|k={k}|section={section}|rig={rig_id}"
     todo: list[tuple[Run, int]] = []
     for run in dataset.query_runs:
         todo += [

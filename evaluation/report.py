@@ -207,10 +207,15 @@ def render_markdown(report: Mapping[str, Any]) -> str:
     robustness = report.get("robustness", {})
     if robustness.get("image_noise"):
         lines += ["", "## AR@1 under image Gaussian noise (Î = I + α·δ, I in [0, 1])", ""]
+        lines += ["Noise is added to the query images only; the database is enrolled clean.", ""]
         lines += ["| α | AR@1 |", "|---|---|"]
         lines += [f"| {p['alpha']:g} | {_fmt(p['AR@1'])} |" for p in robustness["image_noise"]]
     if robustness.get("extrinsic"):
         lines += ["", "## AR@1 under extrinsic calibration error", ""]
+        lines += [
+            "Queries are sent with a rig whose extrinsics carry the error; the database uses the true rig.",
+            "",
+        ]
         lines += ["| t_e (m) | r_e (°) | AR@1 |", "|---|---|---|"]
         lines += [f"| {p['t_e']:g} | {p['r_e_deg']:g} | {_fmt(p['AR@1'])} |" for p in robustness["extrinsic"]]
     plots = report.get("plots", [])

@@ -95,9 +95,10 @@ def read_poses_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
             row = {k.strip(): v for k, v in row.items() if k is not None}
             try:
                 values = {c: float(row[c]) for c in POSE_COLUMNS}
+                stamp = row["GPSTime"].strip()
+                stamps.append(int(stamp) if stamp.isdigit() else round(float(stamp)))
             except (TypeError, ValueError) as exc:
                 raise DatasetLayoutError(f"{path}:{line_no}: bad row: {exc}") from exc
-            stamps.append(int(row["GPSTime"]))
             yaw = sensor_yaw(values["roll"], values["pitch"], values["heading"])
             poses.append([values["easting"], values["northing"], values["altitude"], yaw])
     return np.array(stamps, dtype=np.int64), np.array(poses, dtype=np.float64).reshape(-1, 4)

@@ -122,7 +122,9 @@ def test_robustness_sweeps(live_server, dataset_dir, tmp_path):
     robustness = report["robustness"]
     assert [p["alpha"] for p in robustness["image_noise"]] == [0.0, 0.3]
     assert robustness["query_stride"] == 2
-    cached = [json.loads(line)["pass"] for line in (tmp_path / CACHE_NAME).read_text().splitlines()]
+    cached = [
+        json.loads(line)["pass"].split("|")[0] for line in (tmp_path / CACHE_NAME).read_text().splitlines()
+    ]
     assert cached.count("noise-0.3") == 4  # every 2nd of 2 × 4 query frames
     if report["lfm_used"]:
         assert [(p["t_e"], p["r_e_deg"]) for p in robustness["extrinsic"]] == [(0.0, 0.0), (0.5, 5.0)]
