@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from evaluation.metrics import one_percent_n
 from model.geometry import Calibration, perturb_calibration
 from service.client import FramePayload, PRFusionClient, frame_payload
 from synth.frame import Dataset, Run
@@ -330,6 +331,12 @@ def run_evaluation(options: EvalOptions) -> dict[str, Any]:
     if not dataset.database_runs or not dataset.query_runs:
         raise ValueError(f"dataset {dataset.name} needs a database run and at least one query run")
     section = safe_name(options.section or dataset.name, r"[^A-Za-z0-9._:@+-]")
+    database_size = sum(len(r) for r in dataset.database_runs)
+    if one_percent_n(database_size) > options.k:
+        raise ValueError(
+            f"AR@1% of a {database_size}-place database needs k ≥ {one_percent_n(database_size)}, "
+            f"got k = {options.k}"
+        )
     out = Path(options.out)
     cache = QueryCache(out / CACHE_NAME)
     with PRFusionClient(

@@ -19,6 +19,8 @@ from evaluation.harness import (
 )
 from evaluation.report import recompute_ar1
 from service.client import FramePayload
+from synth.layout import write_calib, write_manifest, write_poses
+from synth.rig import SYNTHTOWN_CALIBRATION
 
 
 @pytest.fixture(scope="module")
@@ -153,6 +155,24 @@ def test_reader_token_cannot_enroll(live_server, dataset_dir, tmp_path, capsys):
     )
     assert code == 1
     assert "403" in capsys.readouterr().err
+
+
+def test_k_too_small_for_the_one_percent_rule_fails_before_any_request(tmp_path):
+    # poses only (frames are never loaded): 150 database places → N = round(1.5) = 2 > k = 1
+    write_calib(tmp_path, SYNTHTOWN_CALIBRATION)
+    write_poses(tmp_path / "db", np.zeros((150, 4)), np.arange(150.0))
+    write_poses(tmp_path / "q", np.zeros((1, 4)), np.zeros(1))
+    write_manifest(
+        tmp_path,
+        0,
+        [
+            {"name": "db", "condition": "sun", "role": "database"},
+            {"name": "q", "condition": "sun", "role": "query"},
+        ],
+    )
+    options = EvalOptions(server="http://127.0.0.1:9", dataset=tmp_path, token="t", out=tmp_path / "out", k=1)
+    with pytest.raises(ValueError, match="needs k ≥ 2"):
+        run_evaluation(options)
 
 
 def test_open_dataset_rejects_unknown_layouts(tmp_path):
