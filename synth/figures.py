@@ -21,44 +21,54 @@ from synth.generate import SynthTown, synthtown_dataset
 BEV_RANGE_M = 40.0
 
 
-def bev_image(points: np.ndarray, size: int = 240, half_range_m: float = BEV_RANGE_M) -> np.ndarray:
-    """LiDAR bird's-eye view (x forward = up), coloured by height, brightness by intensity."""
-    img = np.full((size, size, 3), 12, np.uint8)
+def bev_image(points: np.ndarray, width: int = 320, height: int = 240, half_range_m: float = BEV_RANGE_M):
+    """LiDAR bird's-eye view (x forward = up, ±``half_range_m`` vertically), coloured by height (red =
+    ground, blue = high), brightness by intensity."""
+    img = np.full((height, width, 3), 12, np.uint8)
     xyz = points[:, :3]
-    scale = size / (2 * half_range_m)
-    col = (size / 2 - xyz[:, 1] * scale).astype(int)
-    row = (size / 2 - xyz[:, 0] * scale).astype(int)
-    inside = (col >= 0) & (col < size) & (row >= 0) & (row < size)
+    scale = height / (2 * half_range_m)
+    col = (width / 2 - xyz[:, 1] * scale).astype(int)
+    row = (height / 2 - xyz[:, 0] * scale).astype(int)
+    inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
     z = np.clip((xyz[inside, 2] + 1.8) / 12.0, 0, 1)
-    hue = ((1 - z) * 120).astype(np.uint8)  # OpenCV hue 0..180: blue (high) → red (ground)
+    hue = (z * 120).astype(np.uint8)  # OpenCV hue 0..180: red (ground) → blue (high)
     val = (110 + 145 * np.clip(points[inside, 3] * 2.0, 0, 1)).astype(np.uint8)
     hsv = np.stack([hue, np.full_like(hue, 230), val], 1)[None]
     rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
     order = np.argsort(xyz[inside, 2])  # higher points drawn last
     img[row[inside][order], col[inside][order]] = rgb[order]
-    cv2.circle(img, (size // 2, size // 2), 3, (255, 255, 255), -1)
+    cv2.circle(img, (width // 2, height // 2), 3, (255, 255, 255), -1)
     return img
 
 
 def label(img: np.ndarray, text: str) -> np.ndarray:
     out = img.copy()
-    cv2.putText(out, text, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(out, text, (5, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(out, text, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(out, text, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1, cv2.LINE_AA)
     return out
 
 
-def condition_grid(dataset: Dataset, db_index: int) -> np.ndarray:
-    """Rows = database frame then the nearest frame of each query run; columns = camera | BEV."""
+def condition_grid(dataset: Dataset, db_index: int, scale: float = 0.625) -> np.ndarray:
+    """Columns = the database frame then the nearest frame of each query run; rows = camera, LiDAR BEV."""
     db = dataset.database_runs[0]
-    rows = []
+    columns = []
     for run in [db, *dataset.query_runs]:
         i = db_index if run is db else int(np.argmin(pose_distance(run.poses, db.poses[db_index])))
         frame = run[i]
         d = float(pose_distance(run.poses[i], db.poses[db_index]))
-        cam = label(frame.image, f"{run.name} ({run.condition})")
-        bev = label(bev_image(frame.points, size=frame.image.shape[0]), f"{len(frame.points)} pts, {d:.1f} m")
-        rows.append(np.concatenate([cam, bev], axis=1))
-    return np.concatenate(rows, axis=0)
+        h, w = frame.image.shape[:2]
+        size = (round(w * scale), round(h * scale))
+        cam = cv2.resize(frame.image, size, interpolation=cv2.INTER_AREA)
+        bev = cv2.resize(bev_image(frame.points, w, h), size, interpolation=cv2.INTER_AREA)
+        columns.append(
+            np.concatenate(
+                [
+                    label(cam, run.condition if run is not db else "database (sun)"),
+                    label(bev, f"{len(frame.points)} pts {d:.1f} m"),
+                ]
+            )
+        )
+    return np.concatenate(columns, axis=1)
 
 
 def town_map(synth: SynthTown, size: int = 560) -> np.ndarray:

@@ -156,7 +156,7 @@ def generate(
             run_dir = out / run.name
             for sub in (IMAGES_DIR, POINTS_DIR):  # stale frames of an earlier, longer render
                 shutil.rmtree(run_dir / sub, ignore_errors=True)
-            renderer = synth.renderer(run, nthreads=1 if workers > 1 else 0)  # threads parallelise frames
+            renderer = synth.renderer(run)
 
             def one(i: int, run: RunPlan = run, renderer=renderer, run_dir: Path = run_dir) -> int:
                 image, points = synth.render_frame(renderer, run, i)
