@@ -332,5 +332,5 @@ class Renderer:
                 light += (1.6 * cone * facing / (1 + (d / 9.0) ** 2))[:, None] * HEADLIGHT_COLOUR
             else:
                 down = np.clip((lvec[:, 2] - 0.25) / 0.5, 0, 1)  # light falls below the head
-                light += (1.2 * down * facing / (1 + (d / 3.5) ** 2))[:, None] * STREET_LIGHT_COLOUR
+                light += (2.5 * down * facing / (1 + (d / 4.5) ** 2))[:, None] * STREET_LIGHT_COLOUR
         return light
