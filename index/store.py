@@ -24,6 +24,7 @@ import fcntl
 import json
 import logging
 import math
+import numbers
 import os
 import queue
 import sqlite3
@@ -536,7 +537,7 @@ class PlaceStore:
                 raise ValueError(f"place {pid!r}: frame_sha256 must be a non-empty string")
             for name in ("x", "y", "z", "yaw"):
                 value = getattr(record, name)
-                if not isinstance(value, int | float) or not math.isfinite(value):
+                if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
                     raise ValueError(f"place {pid!r}: {name} must be a finite number, got {value!r}")
             if not isinstance(record.tags, dict) or not all(
                 isinstance(k, str) and isinstance(v, str) for k, v in record.tags.items()

@@ -101,10 +101,21 @@ def test_bad_descriptor_refused_before_writing(store, records, descriptor, error
 
 def test_bad_metadata_refused(store, records):
     (record,) = records(1)
-    for bad in ({"x": float("nan")}, {"section": ""}, {"place_id": ""}, {"tags": {"a": 1}}):
+    for bad in (
+        {"x": float("nan")},
+        {"y": "1"},
+        {"z": True},
+        {"section": ""},
+        {"place_id": ""},
+        {"tags": {"a": 1}},
+    ):
         with pytest.raises(ValueError):
             store.add([dataclasses.replace(record, **bad)])
     assert store.count() == 0
+    (outcome,) = store.add(
+        [dataclasses.replace(record, x=np.float32(1.5), y=np.int64(2))]
+    )  # numpy scalars ok
+    assert outcome.status == "created" and store.get(record.place_id).x == 1.5
 
 
 def test_other_checkpoint_descriptors_refused(store, records):
