@@ -63,6 +63,20 @@ def recall_at_1(db_desc, db_poses, q_desc, q_poses, threshold_m: float) -> float
     return float(hit[has_positive].mean())
 
 
+def print_run_statistics(ds) -> None:
+    """Per run: mean image brightness (0..255) and mean LiDAR returns per scan."""
+    seasons = {r["name"]: r.get("season", "?") for r in ds.meta.get("runs", [])}
+    print("| run | condition | season | frames | mean image intensity | mean LiDAR returns |")
+    print("|---|---|---|---|---|---|")
+    for run in ds.runs:
+        frames = [run[i] for i in range(len(run))]
+        brightness = np.mean([f.image.mean() for f in frames])
+        returns = np.mean([len(f.points) for f in frames])
+        season = seasons.get(run.name, "?")
+        print(f"| {run.name} | {run.condition} | {season} | {len(run)} | {brightness:.1f} | {returns:.0f} |")
+    print()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -70,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dataset", required=True, help="a SynthTown dataset directory")
     args = parser.parse_args(argv)
     ds = read_synthtown(args.dataset)
+    print_run_statistics(ds)
     db = ds.database_runs[0]
     rows = {}
     for name, fn in DESCRIPTORS.items():

@@ -203,7 +203,7 @@ def write_dataset(directory: str | Path, dataset: Dataset, town_seed: int | None
     write_calib(directory, dataset.calib)
     for run in dataset.runs:
         write_run(directory, run)
-    extra = {k: v for k, v in dataset.meta.items() if k != "town_seed"}
+    extra = {k: v for k, v in dataset.meta.items() if k not in ("town_seed", "runs", "positive_threshold_m")}
     runs = [
         {"name": r.name, "condition": r.condition, "role": r.role, "frames": len(r)} for r in dataset.runs
     ]

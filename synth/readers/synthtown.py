@@ -109,7 +109,7 @@ def read_synthtown(directory: str | Path) -> Dataset:
                 frame_ids=ids,
             )
         )
-    meta = {k: v for k, v in manifest.items() if k not in ("runs", "positive_threshold_m")}
+    meta = {k: v for k, v in manifest.items() if k != "positive_threshold_m"}  # incl. the raw run entries
     return Dataset(
         name=directory.resolve().name,
         runs=runs,

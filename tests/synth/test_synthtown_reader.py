@@ -100,6 +100,8 @@ def test_write_dataset_round_trip(tmp_path):
     out = write_dataset(tmp_path / "copy", ds)
     back = read_synthtown(out)
     assert back.meta["town_seed"] == 5
+    again = read_synthtown(write_dataset(tmp_path / "copy2", back))  # a read dataset writes back as is
+    assert [r.name for r in again.runs] == ["db"] and again.meta["runs"][0]["frames"] == 2
     np.testing.assert_array_equal(back.run("db")[1].points, frames[1][1])
     np.testing.assert_allclose(back.run("db").poses, run.poses)
 
