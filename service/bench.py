@@ -39,6 +39,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=32, help="database frames to enroll")
     parser.add_argument("--batch", type=int, default=16, help="frames per batch enrollment request")
     parser.add_argument("--seed", type=int, default=11, help="SynthTown seed of the frames")
+    parser.add_argument(
+        "--micro-batch",
+        default="8",
+        help="server micro-batch sizes to compare, comma separated (1 = no micro-batching), e.g. 1,8",
+    )
 
 
 def _free_port() -> int:
@@ -72,10 +77,15 @@ def _synthtown_payloads(seed: int, frames: int) -> tuple[list[FramePayload], lis
 class Server:
     """`prfusion serve` in a child process on a free loopback port with throwaway keys and data."""
 
-    def __init__(self, checkpoint: Path | None, data_dir: Path) -> None:
+    def __init__(self, checkpoint: Path | None, data_dir: Path, micro_batch: int) -> None:
         self.port = _free_port()
         self.token = secrets.token_urlsafe(16)
-        env = {**os.environ, "PRFUSION_API_KEYS": f"admin:{self.token}", "PRFUSION_LOG_LEVEL": "warning"}
+        env = {
+            **os.environ,
+            "PRFUSION_API_KEYS": f"admin:{self.token}",
+            "PRFUSION_LOG_LEVEL": "warning",
+            "PRFUSION_MICRO_BATCH_SIZE": str(micro_batch),
+        }
         command = [sys.executable, str(REPO_ROOT / "prfusion_cli.py"), "serve", "--port", str(self.port)]
         command += ["--data-dir", str(data_dir)]
         if checkpoint is not None:
@@ -148,11 +158,11 @@ def measure_enroll(client: PRFusionClient, frames: list[FramePayload], metas: li
     }
 
 
-def run(args: argparse.Namespace) -> dict:
-    levels = [int(c) for c in args.clients.split(",") if c.strip()]
-    db_frames, metas, query_frames = _synthtown_payloads(args.seed, args.frames)
+def bench_server(args: argparse.Namespace, micro_batch: int, levels: list[int], payloads: tuple) -> dict:
+    """One server with ``micro_batch``: batch enrollment, then every concurrency level."""
+    db_frames, metas, query_frames = payloads
     with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as data_dir:
-        server = Server(args.checkpoint, Path(data_dir))
+        server = Server(args.checkpoint, Path(data_dir), micro_batch)
         try:
             with PRFusionClient(server.url, server.token, timeout=300) as client:
                 client.wait_ready(timeout=300)
@@ -161,24 +171,41 @@ def run(args: argparse.Namespace) -> dict:
                 measure_queries(server.url, server.token, query_frames[:2], 1, 2)  # warm-up
                 results = [
                     measure_queries(server.url, server.token, query_frames, c, max(args.queries, 2 * c))
-                    for c in tqdm(levels, desc="query levels", file=sys.stderr)
+                    for c in tqdm(levels, desc=f"micro-batch {micro_batch}", file=sys.stderr)
                 ]
         finally:
             server.stop()
     by_clients = {r["clients"]: r for r in results}
+    top = max(levels)
     ratio = None
-    if 1 in by_clients and max(levels) in by_clients and by_clients[1]["throughput_qps"]:
-        ratio = round(by_clients[max(levels)]["throughput_qps"] / by_clients[1]["throughput_qps"], 2)
+    if 1 in by_clients and by_clients[1]["throughput_qps"]:
+        ratio = round(by_clients[top]["throughput_qps"] / by_clients[1]["throughput_qps"], 2)
+    return {
+        "micro_batch": micro_batch,
+        "info": info,
+        "batch_enroll": enroll,
+        "queries": results,
+        f"throughput_ratio_{top}_vs_1": ratio,
+    }
+
+
+def run(args: argparse.Namespace) -> dict:
+    levels = [int(c) for c in args.clients.split(",") if c.strip()]
+    sizes = [int(b) for b in args.micro_batch.split(",") if b.strip()]
+    payloads = _synthtown_payloads(args.seed, args.frames)
+    runs = [bench_server(args, size, levels, payloads) for size in sizes]
+    info = runs[0].pop("info")
+    for extra in runs[1:]:
+        extra.pop("info")
     return {
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, no GPU",
+        "load_average_1m": round(os.getloadavg()[0], 2),
         "model": info["model"],
         "checkpoint_sha256": info["checkpoint_sha256"][:16],
         "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped default",
         "index": f"{info.get('index_backend')}/{info.get('index_type')}",
-        "points_per_frame": int(np.mean([len(f.points) // 16 for f in query_frames])),
-        "batch_enroll": enroll,
-        "queries": results,
-        f"throughput_ratio_{max(levels)}_vs_1": ratio,
+        "points_per_frame": int(np.mean([len(f.points) // 16 for f in payloads[2]])),
+        "runs": runs,
     }
 
 
@@ -187,18 +214,22 @@ def main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
         return 0
-    print(f"model {report['model']} ({report['checkpoint']}), index {report['index']}, {report['machine']}")
-    enroll = report["batch_enroll"]
     print(
-        f"batch enroll: {enroll['frames']} frames in batches of {enroll['batch']}: "
-        f"{enroll['frames_per_s']} frames/s"
+        f"model {report['model']} ({report['checkpoint']}), index {report['index']}, {report['machine']}, "
+        f"load average {report['load_average_1m']}"
     )
-    print(f"{'clients':>8} {'p50 ms':>9} {'p99 ms':>9} {'queries/s':>10} {'errors':>7}")
-    for row in report["queries"]:
+    for result in report["runs"]:
+        enroll = result["batch_enroll"]
         print(
-            f"{row['clients']:>8} {row['p50_ms']:>9} {row['p99_ms']:>9} "
-            f"{row['throughput_qps']:>10} {row['errors']:>7}"
+            f"micro-batch {result['micro_batch']}: batch enroll {enroll['frames']} frames in batches of "
+            f"{enroll['batch']}: {enroll['frames_per_s']} frames/s"
         )
-    key = next(k for k in report if k.startswith("throughput_ratio"))
-    print(f"throughput ratio ({key.removeprefix('throughput_ratio_')}): {report[key]}")
+        print(f"{'clients':>8} {'p50 ms':>9} {'p99 ms':>9} {'queries/s':>10} {'errors':>7}")
+        for row in result["queries"]:
+            print(
+                f"{row['clients']:>8} {row['p50_ms']:>9} {row['p99_ms']:>9} "
+                f"{row['throughput_qps']:>10} {row['errors']:>7}"
+            )
+        key = next(k for k in result if k.startswith("throughput_ratio"))
+        print(f"throughput ratio ({key.removeprefix('throughput_ratio_')}): {result[key]}")
     return 0

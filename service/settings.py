@@ -39,7 +39,7 @@ class Settings(BaseSettings):
     max_k: int = Field(100, ge=1)
 
     # Inference: a micro-batching queue in front of the model.
-    micro_batch_size: int = Field(16, ge=1)
+    micro_batch_size: int = Field(8, ge=1)
     micro_batch_wait_ms: float = Field(4.0, ge=0.0)
     workers: int = Field(1, ge=1, le=8)  # inference worker threads sharing the one model
     torch_threads: int = Field(0, ge=0)  # 0: all cores of this machine
