@@ -6,6 +6,7 @@ validates a frame the same way.
 
 from __future__ import annotations
 
+import asyncio
 import json
 from dataclasses import dataclass
 from typing import TypeVar
@@ -57,6 +58,23 @@ async def read_frame(image: UploadFile, points: UploadFile, limits: Limits, labe
         if label:
             problem.detail = f"{label}: {problem.detail}"
         raise
+
+
+async def read_frames(
+    images: list[UploadFile], points: list[UploadFile], limits: Limits
+) -> list[DecodedFrame]:
+    """Decode a batch in parallel on the thread pool; a failure names the first bad frame by index."""
+    outcomes = await asyncio.gather(
+        *(
+            read_frame(im, pt, limits, label=f"frame {i}")
+            for i, (im, pt) in enumerate(zip(images, points, strict=True))
+        ),
+        return_exceptions=True,
+    )
+    for outcome in outcomes:
+        if isinstance(outcome, BaseException):
+            raise outcome
+    return list(outcomes)
 
 
 @dataclass(frozen=True)

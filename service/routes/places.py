@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, File, Form, Path, Query, Response, Uploa
 
 from index.types import PlaceRecord
 from service.enrollment import EnrollInput, EnrollResult, enroll
-from service.frames import parse_meta, read_frame
+from service.frames import parse_meta, read_frame, read_frames
 from service.problems import Problem, problem_responses
 from service.routes.deps import not_found, ready_service, require_operator, require_reader
 from service.routes.schemas import (
@@ -100,10 +100,7 @@ async def enroll_batch(
 ) -> EnrollBatchResponse:
     check_batch_counts(state, len(image), len(points), len(meta))
     metas = [parse_meta(text, EnrollMeta, what=f"frame {i}: meta") for i, text in enumerate(meta)]
-    frames = [
-        await read_frame(im, pt, state.limits, label=f"frame {i}")
-        for i, (im, pt) in enumerate(zip(image, points, strict=True))
-    ]
+    frames = await read_frames(image, points, state.limits)
     results = await enroll(
         state, [EnrollInput(f, m) for f, m in zip(frames, metas, strict=True)], replace=replace
     )

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, File, Form, UploadFile
 
 from index.types import Hit
 from service.decode import DecodedFrame
-from service.frames import RigChoice, choose_rig, parse_meta, read_frame
+from service.frames import RigChoice, choose_rig, parse_meta, read_frame, read_frames
 from service.problems import Problem, problem_responses
 from service.routes.deps import ready_service, require_reader
 from service.routes.places import check_batch_counts
@@ -150,10 +150,7 @@ async def query_batch(
     check_batch_counts(state, len(image), len(points), None if meta is None else len(meta))
     texts = meta if meta is not None else [None] * len(image)
     metas = [parse_meta(text, QueryMeta, what=f"frame {i}: meta") for i, text in enumerate(texts)]
-    frames = [
-        await read_frame(im, pt, state.limits, label=f"frame {i}")
-        for i, (im, pt) in enumerate(zip(image, points, strict=True))
-    ]
+    frames = await read_frames(image, points, state.limits)
     rigs = []
     for i, (m, f) in enumerate(zip(metas, frames, strict=True)):
         try:
