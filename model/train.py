@@ -34,11 +34,12 @@ from model.recall import recall_at_n
 from synth.readers.synthtown import read_synthtown
 
 TRAIN_DEFAULTS = {
-    "train_seeds": [1001, 1002, 1003],
+    "train_seeds": [1001, 1002, 1003, 1004, 1005, 1006],
     "val_seed": 2001,
-    "eval_seeds": [3001],  # recorded so nobody trains on them; never loaded here
+    "eval_seeds": [3001, 3002],  # reserved for evaluation: recorded so nobody trains on them; never loaded
     "frames": 80,
-    "epochs": 6,
+    "val_frames": 40,
+    "epochs": 5,
     "steps_per_epoch": 60,
     "pairs": 8,
     "lr": 1e-3,
@@ -66,7 +67,7 @@ def resume_path(out: Path) -> Path:
 def training_settings(config: dict, args: argparse.Namespace) -> dict:
     settings = dict(TRAIN_DEFAULTS)
     settings.update(config.get("training", {}))
-    for key in ("epochs", "steps_per_epoch", "pairs", "frames", "val_seed", "seed"):
+    for key in ("epochs", "steps_per_epoch", "pairs", "frames", "val_frames", "val_seed", "seed"):
         value = getattr(args, key, None)
         if value is not None:
             settings[key] = value
@@ -145,7 +146,7 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
 
     towns = [load_town(seed, settings["frames"]) for seed in settings["train_seeds"]]
     samplers = [PairSampler(t, settings["positive_m"], settings["negative_m"]) for t in towns]
-    val_town = load_town(settings["val_seed"], settings["frames"])
+    val_town = load_town(settings["val_seed"], settings["val_frames"])
     calibrated = uses_calibration(config)
     pre = model.preprocess_config
     started = time.time()
@@ -192,7 +193,9 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
             "trained": True,
             "command": command,
             "git_revision": git_revision(),
-            "data": {k: settings[k] for k in ("train_seeds", "val_seed", "eval_seeds", "frames")},
+            "data": {
+                k: settings[k] for k in ("train_seeds", "val_seed", "eval_seeds", "frames", "val_frames")
+            },
             "settings": settings,
             "epochs_done": epoch + 1,
             "history": history,
@@ -231,8 +234,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, help="database frames per training town")
     parser.add_argument("--train-seeds", dest="train_seeds", help="comma-separated SynthTown seeds")
     parser.add_argument("--val-seed", dest="val_seed", type=int)
+    parser.add_argument(
+        "--val-frames", dest="val_frames", type=int, help="database frames of the validation town"
+    )
     parser.add_argument("--seed", type=int, help="initialisation / sampling seed")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (1: on a shared 2-core machine, 2 threads ran 8x slower)",
+    )
 
 
 def main(args: argparse.Namespace) -> int:

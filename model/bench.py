@@ -1,0 +1,177 @@
+"""`prfusion bench model [--json]`: descriptor throughput and peak memory of every variant.
+
+All variants are measured side by side in one run, each in a fresh child process (so its peak
+memory is its own), on the same frames: a SynthTown render when one is given (``--dataset``) or
+cached under var/cache, else synthetic street-like frames of the same size (320×240, ~30k points).
+Frames/s counts the whole `Embedder.embed` path (preprocessing + network), at batch 1 and 16.
+Weights are random: throughput does not depend on their values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import platform
+import resource
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+
+from model.config import VARIANTS
+
+PAPER_A100_FPS = {"late-fusion": 95.0, "prfusion": 65.0, "prfusion++": 40.0}
+RECORD_FILE = Path(__file__).resolve().parent.parent / "docs" / "bench" / "model.jsonl"
+
+
+def synthetic_frames(n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    frames = []
+    for _ in range(n):
+        image = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+        m = 30_000
+        ang, rad = rng.uniform(-np.pi, np.pi, m), rng.uniform(2.0, 100.0, m)
+        z = np.where(rng.random(m) < 0.5, -1.8, rng.uniform(-1.8, 8.0, m))
+        pts = np.stack([rad * np.cos(ang), rad * np.sin(ang), z, rng.random(m)], axis=1).astype(np.float32)
+        frames.append((image, pts))
+    return frames
+
+
+def dataset_frames(directory: Path, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    from synth.readers.synthtown import read_synthtown
+
+    run = read_synthtown(directory).database_runs[0]
+    return [(run[i].image, run[i].points) for i in range(min(n, len(run)))]
+
+
+def _rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _measure(variant: str, frames, threads: int, repeats: int, queue) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    from model.checkpoint import build_model, file_sha256, save_checkpoint  # noqa: F401
+    from model.config import load_config
+    from model.embedder import Embedder
+    from synth.rig import SYNTHTOWN_CALIBRATION
+
+    config = load_config(variant)
+    torch.manual_seed(0)
+    embedder = Embedder(build_model(config), config, checkpoint_sha256="untrained")
+    calibs = [SYNTHTOWN_CALIBRATION] * len(frames)
+    images, points = [f[0] for f in frames], [f[1] for f in frames]
+    embedder.embed(images[:2], points[:2], calibs[:2])  # warm-up
+    baseline = _rss_mib()
+    result = {
+        "variant": variant,
+        "descriptor_dim": embedder.descriptor_dim,
+        "parameters": sum(p.numel() for p in embedder.model.parameters()),
+    }
+    for batch in (1, 16):
+        embedder.max_batch = batch
+        n = min(len(frames), batch * repeats if batch > 1 else repeats * 4)
+        start = time.perf_counter()
+        embedder.embed(images[:n], points[:n], calibs[:n])
+        result[f"fps_b{batch}"] = round(n / (time.perf_counter() - start), 2)
+    prepared = [
+        embedder.prepare(i, p, c) for i, p, c in zip(images[:16], points[:16], calibs[:16], strict=True)
+    ]
+    start = time.perf_counter()
+    for _ in range(repeats):
+        embedder.embed_prepared(prepared)
+    result["network_fps_b16"] = round(16 * repeats / (time.perf_counter() - start), 2)
+    start = time.perf_counter()
+    for i, p, c in zip(images[:16], points[:16], calibs[:16], strict=True):
+        embedder.prepare(i, p, c)
+    result["preprocess_ms_per_frame"] = round((time.perf_counter() - start) / 16 * 1000, 2)
+    result["peak_rss_mib"] = round(_rss_mib(), 1)
+    result["peak_rss_over_idle_mib"] = round(_rss_mib() - baseline, 1)
+    queue.put(result)
+
+
+def run_bench(variants, frames, threads: int, repeats: int) -> list[dict]:
+    ctx = mp.get_context("spawn")
+    results = []
+    for variant in variants:
+        queue = ctx.Queue()
+        proc = ctx.Process(target=_measure, args=(variant, frames, threads, repeats, queue))
+        proc.start()
+        results.append(queue.get())
+        proc.join()
+    return results
+
+
+def cost_ratios(results: list[dict]) -> dict:
+    """fps(variant) / fps(late-fusion) at batch 16, here and on the paper's A100."""
+    by = {r["variant"]: r for r in results}
+    ratios = {}
+    if "late-fusion" in by:
+        for v in ("prfusion", "prfusion++"):
+            if v in by:
+                ratios[f"{v}/late-fusion"] = {
+                    "here_b16": round(by[v]["fps_b16"] / by["late-fusion"]["fps_b16"], 3),
+                    "paper_a100": round(PAPER_A100_FPS[v] / PAPER_A100_FPS["late-fusion"], 3),
+                }
+    return ratios
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variants")
+    parser.add_argument("--dataset", type=Path, help="SynthTown directory to take frames from")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3, help="batches of 16 timed per variant")
+    parser.add_argument("--record", action="store_true", help=f"append the JSON to {RECORD_FILE}")
+
+
+def _default_dataset() -> Path | None:
+    cache = Path(__file__).resolve().parent.parent / "var" / "cache" / "synthtown"
+    found = (
+        sorted(p for p in cache.glob("town-*") if (p / "manifest.json").is_file()) if cache.is_dir() else []
+    )
+    return found[0] if found else None
+
+
+def main(args: argparse.Namespace) -> int:
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+    dataset = args.dataset or _default_dataset()
+    n = 16 * args.repeats
+    frames = dataset_frames(dataset, n) if dataset else synthetic_frames(n)
+    if len(frames) < n:
+        frames = (frames * (n // len(frames) + 1))[:n]
+    results = run_bench(variants, frames, args.threads, args.repeats)
+    report = {
+        "bench": "model",
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "machine": f"{platform.machine()}, {mp.cpu_count()} CPU cores, no GPU used",
+        "torch_threads": args.threads,
+        "frames": str(dataset) if dataset else "synthetic 320x240 + 30k points",
+        "results": results,
+        "ratios_vs_late_fusion": cost_ratios(results),
+    }
+    if args.record:
+        RECORD_FILE.parent.mkdir(parents=True, exist_ok=True)
+        with RECORD_FILE.open("a") as fh:
+            fh.write(json.dumps(report) + "\n")
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    header = ("variant", "dim", "fps b1", "fps b16", "net b16", "prep ms", "peak MiB")
+    print(f"{header[0]:28s} " + " ".join(f"{h:>8s}" for h in header[1:]))
+    for r in results:
+        print(
+            f"{r['variant']:28s} {r['descriptor_dim']:8d} {r['fps_b1']:8.1f} {r['fps_b16']:8.1f} "
+            f"{r['network_fps_b16']:8.1f} {r['preprocess_ms_per_frame']:8.1f} {r['peak_rss_mib']:9.0f}"
+        )
+    for name, ratio in report["ratios_vs_late_fusion"].items():
+        here, paper = ratio["here_b16"], ratio["paper_a100"]
+        print(f"{name}: {here:.2f} here (batch 16) vs {paper:.2f} on the paper's A100")
+    print(f"model bench: {len(results)} variants, {report['machine']}, {args.threads} threads")
+    return 0

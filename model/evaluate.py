@@ -1,0 +1,93 @@
+"""`python -m model.evaluate`: the offline variant table (per-condition R@1, AR@1, AR@1%).
+
+Embeds a held-out SynthTown town in-process with each checkpoint and scores every query run
+against the database run (25 m). It is the model-level counterpart of `prfusion eval`, which
+measures the same thing through the HTTP service.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from model.embedder import Embedder
+from model.recall import one_percent_n, recall_at_n
+from synth.frame import CONDITIONS, Dataset
+from synth.readers.synthtown import read_synthtown
+
+
+def embed_run(embedder: Embedder, run, use_calib: bool) -> tuple[np.ndarray, np.ndarray]:
+    prepared = []
+    for frame in tqdm(run, desc=f"{embedder.variant} {run.name}", leave=False):
+        prepared.append(embedder.prepare(frame.image, frame.points, run.calib if use_calib else None))
+    return embedder.embed_prepared(prepared), run.poses[:, :2]
+
+
+def evaluate(embedder: Embedder, dataset: Dataset, use_calib: bool = True) -> dict:
+    db_desc, db_xy = embed_run(embedder, dataset.database_runs[0], use_calib)
+    n1 = one_percent_n(len(db_desc))
+    per_condition, r1_pct = {}, []
+    for run in dataset.query_runs:
+        q_desc, q_xy = embed_run(embedder, run, use_calib)
+        curve, n_valid = recall_at_n(db_desc, db_xy, q_desc, q_xy, dataset.positive_threshold_m, 25)
+        if n_valid:
+            per_condition[run.condition] = round(float(curve[0]), 1)
+            r1_pct.append(float(curve[n1 - 1]))
+    return {
+        "variant": embedder.variant,
+        "checkpoint_sha256": embedder.checkpoint_sha256,
+        "calibration": use_calib,
+        "r1": per_condition,
+        "ar1": round(float(np.mean(list(per_condition.values()))), 1),
+        "ar1_pct": round(float(np.mean(r1_pct)), 1),
+        "trained": bool(embedder.meta.get("trained", False)),
+    }
+
+
+def markdown_table(rows: list[dict]) -> str:
+    conditions = [c for c in CONDITIONS if any(c in r["r1"] for r in rows)]
+    head = "| variant | " + " | ".join(conditions) + " | AR@1 | AR@1% |"
+    lines = [head, "|" + "---|" * (len(conditions) + 3)]
+    for r in rows:
+        name = r["variant"] + ("" if r["calibration"] else " (no rig)")
+        cells = [f"{r['r1'].get(c, float('nan')):.1f}" for c in conditions]
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {r['ar1']:.1f} | {r['ar1_pct']:.1f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__)
+    parser.add_argument("--dataset", type=Path, required=True, help="held-out SynthTown directory")
+    parser.add_argument("--checkpoints", type=Path, nargs="+", required=True)
+    parser.add_argument("--no-rig-too", action="store_true", help="also score LFM variants without a rig")
+    parser.add_argument("--out", type=Path, help="write the rows as JSON here")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    dataset = read_synthtown(args.dataset)
+    rows = []
+    started = time.time()
+    for path in args.checkpoints:
+        embedder = Embedder.load(path)
+        rows.append(evaluate(embedder, dataset))
+        if args.no_rig_too and embedder.uses_calibration:
+            rows.append(evaluate(embedder, dataset, use_calib=False))
+        print(json.dumps(rows[-1]), file=sys.stderr)
+    table = markdown_table(rows)
+    print(table)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"dataset": str(args.dataset), "rows": rows}, indent=2) + "\n")
+    print(f"evaluated {len(rows)} rows on {dataset.name} in {time.time() - started:.0f} s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
