@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import asyncio
 import json
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
 from fastapi import UploadFile
 from pydantic import BaseModel, ValidationError
-from starlette.concurrency import run_in_threadpool
 
 from model.geometry import Calibration, project_points
 from service.decode import DecodedFrame, Limits, decode_frame
@@ -48,12 +48,18 @@ def parse_meta(text: str | None, model: type[M], what: str = "meta") -> M:
         raise Problem(422, "invalid-meta", f"{what}: {issues}") from err
 
 
-async def read_frame(image: UploadFile, points: UploadFile, limits: Limits, label: str = "") -> DecodedFrame:
-    """Read both uploads and decode them off the event loop; ``label`` prefixes errors in batches."""
+async def read_frame(
+    image: UploadFile, points: UploadFile, limits: Limits, executor: Executor | None = None, label: str = ""
+) -> DecodedFrame:
+    """Read both uploads and decode them on ``executor`` (the service's bounded CPU pool), off the
+    event loop; ``label`` prefixes errors in batches."""
     image_bytes = await image.read()
     points_bytes = await points.read()
+    loop = asyncio.get_running_loop()
     try:
-        return await run_in_threadpool(decode_frame, image_bytes, points_bytes, points.filename, limits)
+        return await loop.run_in_executor(
+            executor, decode_frame, image_bytes, points_bytes, points.filename, limits
+        )
     except Problem as problem:
         if label:
             problem.detail = f"{label}: {problem.detail}"
@@ -61,12 +67,12 @@ async def read_frame(image: UploadFile, points: UploadFile, limits: Limits, labe
 
 
 async def read_frames(
-    images: list[UploadFile], points: list[UploadFile], limits: Limits
+    images: list[UploadFile], points: list[UploadFile], limits: Limits, executor: Executor | None = None
 ) -> list[DecodedFrame]:
     """Decode a batch in parallel on the thread pool; a failure names the first bad frame by index."""
     outcomes = await asyncio.gather(
         *(
-            read_frame(im, pt, limits, label=f"frame {i}")
+            read_frame(im, pt, limits, executor, label=f"frame {i}")
             for i, (im, pt) in enumerate(zip(images, points, strict=True))
         ),
         return_exceptions=True,

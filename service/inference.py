@@ -6,8 +6,9 @@ and runs a single forward pass for all of them, so concurrent clients share forw
 throughput grows with concurrency while a lone client waits at most ``max_wait_ms`` extra.
 
 With ``prepare`` + ``embed_prepared`` (the Embedder has both), per-frame preprocessing (voxelising,
-projecting, resizing) runs in the request's thread-pool thread instead of the model's worker, so it
-overlaps with the forward pass of the previous batch rather than queueing behind it.
+projecting, resizing) runs on ``prepare_executor`` (the service's small CPU pool) instead of the
+model's worker, so it overlaps with the forward pass of the previous batch rather than queueing
+behind it, while the pool's size bounds how many cores preprocessing can take from the model.
 """
 
 from __future__ import annotations
@@ -18,12 +19,11 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from starlette.concurrency import run_in_threadpool
 
 from model.geometry import Calibration
 
@@ -50,12 +50,14 @@ class InferenceQueue:
         on_batch: Callable[[int, float], None] | None = None,
         prepare: Callable[[np.ndarray, np.ndarray, Calibration | None], Any] | None = None,
         embed_prepared: Callable[[Sequence[Any]], np.ndarray] | None = None,
+        prepare_executor: Executor | None = None,
     ) -> None:
         if max_batch < 1 or workers < 1:
             raise ValueError("max_batch and workers must be at least 1")
         if (prepare is None) != (embed_prepared is None):
             raise ValueError("give both prepare and embed_prepared, or neither")
         self._prepare = prepare
+        self._prepare_executor = prepare_executor
         if embed_prepared is not None:
             self._run_batch = embed_prepared
         else:
@@ -101,7 +103,8 @@ class InferenceQueue:
     async def _prepared(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> Any:
         if self._prepare is None:
             return (image, points, calib)
-        return await run_in_threadpool(self._prepare, image, points, calib)
+        loop = asyncio.get_running_loop()
+        return await loop.run_in_executor(self._prepare_executor, self._prepare, image, points, calib)
 
     async def embed(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> np.ndarray:
         frame = await self._prepared(image, points, calib)

@@ -42,6 +42,7 @@ class Settings(BaseSettings):
     micro_batch_size: int = Field(8, ge=1)
     micro_batch_wait_ms: float = Field(4.0, ge=0.0)
     workers: int = Field(1, ge=1, le=8)  # inference worker threads sharing the one model
+    preprocess_workers: int = Field(2, ge=1, le=64)  # threads decoding uploads and preprocessing frames
     torch_threads: int = Field(0, ge=0)  # 0: all cores of this machine
     faiss_threads: int = Field(1, ge=0)
 

@@ -83,6 +83,10 @@ class ServiceState:
         self.store: Any = None
         self.inference: InferenceQueue | None = None
         self.store_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="prfusion-store")
+        # Decoding and preprocessing: bounded so concurrent uploads cannot starve the model's threads.
+        self.cpu_pool = ThreadPoolExecutor(
+            max_workers=settings.preprocess_workers, thread_name_prefix="prfusion-preprocess"
+        )
         self.ready = threading.Event()
         self.load_error: str | None = None
         self.rigs: dict[str, dict] = {}
@@ -110,6 +114,7 @@ class ServiceState:
                 on_batch=self.metrics.observe_batch,
                 prepare=embedder.prepare if staged else None,
                 embed_prepared=embedder.embed_prepared if staged else None,
+                prepare_executor=self.cpu_pool,
             )
             self.inference.start()
             if self._on_ready is not None:
@@ -146,6 +151,7 @@ class ServiceState:
         if self.store is not None:
             self.store_pool.submit(self.store.close).result()
         self.store_pool.shutdown(wait=True)
+        self.cpu_pool.shutdown(wait=True)
 
     # -- access for routes ------------------------------------------------------------------------
 

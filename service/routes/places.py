@@ -76,7 +76,7 @@ async def enroll_place(
     state: ServiceState = Depends(ready_service),
 ) -> EnrolledPlace:
     parsed = parse_meta(meta, EnrollMeta)
-    frame = await read_frame(image, points, state.limits)
+    frame = await read_frame(image, points, state.limits, state.cpu_pool)
     [result] = await enroll(state, [EnrollInput(frame, parsed)], replace=replace)
     response.status_code = 201 if result.status == "created" else 200
     return _enrolled(result)
@@ -100,7 +100,7 @@ async def enroll_batch(
 ) -> EnrollBatchResponse:
     check_batch_counts(state, len(image), len(points), len(meta))
     metas = [parse_meta(text, EnrollMeta, what=f"frame {i}: meta") for i, text in enumerate(meta)]
-    frames = await read_frames(image, points, state.limits)
+    frames = await read_frames(image, points, state.limits, state.cpu_pool)
     results = await enroll(
         state, [EnrollInput(f, m) for f, m in zip(frames, metas, strict=True)], replace=replace
     )

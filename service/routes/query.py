@@ -113,7 +113,7 @@ async def query(
 ) -> QueryResponse:
     started = time.perf_counter()
     parsed = parse_meta(meta, QueryMeta)
-    frame = await read_frame(image, points, state.limits)
+    frame = await read_frame(image, points, state.limits, state.cpu_pool)
     rig = await _rig(state, parsed, frame)
     decoded = time.perf_counter()
     descriptor = _finite(await state.inference.embed(frame.image, frame.points, rig.calib))
@@ -150,7 +150,7 @@ async def query_batch(
     check_batch_counts(state, len(image), len(points), None if meta is None else len(meta))
     texts = meta if meta is not None else [None] * len(image)
     metas = [parse_meta(text, QueryMeta, what=f"frame {i}: meta") for i, text in enumerate(texts)]
-    frames = await read_frames(image, points, state.limits)
+    frames = await read_frames(image, points, state.limits, state.cpu_pool)
     rigs = []
     for i, (m, f) in enumerate(zip(metas, frames, strict=True)):
         try:
@@ -223,7 +223,7 @@ async def descriptors(
     state: ServiceState = Depends(ready_service),
 ) -> DescriptorResponse:
     parsed = parse_meta(meta, QueryMeta)
-    frame = await read_frame(image, points, state.limits)
+    frame = await read_frame(image, points, state.limits, state.cpu_pool)
     rig = await _rig(state, parsed, frame)
     descriptor = _finite(await state.inference.embed(frame.image, frame.points, rig.calib))
     return DescriptorResponse(

@@ -8,7 +8,7 @@ from datetime import datetime
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 ID_PATTERN = r"^[A-Za-z0-9._-]{1,128}$"
-SECTION_PATTERN = r"^[A-Za-z0-9._:@+-]{1,128}$"
+SECTION_PATTERN = r"^[^/\x00-\x1f\x7f]{1,128}$"  # any name that can sit in a URL path segment
 MAX_TAGS = 32
 
 
@@ -19,9 +19,11 @@ def _finite(value: float) -> float:
 
 
 class EnrollMeta(BaseModel):
-    """``meta`` of an enrollment: where the frame was taken and which map section it belongs to."""
+    """``meta`` of an enrollment: where the frame was taken and which map section it belongs to.
 
-    model_config = ConfigDict(extra="forbid")
+    Unknown keys are ignored (clients may send extra bookkeeping), the listed ones are validated."""
+
+    model_config = ConfigDict(extra="ignore")
 
     place_id: str | None = Field(None, pattern=ID_PATTERN, examples=["db-000042"])
     section: str = Field(pattern=SECTION_PATTERN, examples=["town7-database"])
@@ -59,7 +61,7 @@ class EnrollMeta(BaseModel):
 class QueryMeta(BaseModel):
     """``meta`` of a query: how many places to return, an optional section filter and rig."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="ignore")
 
     k: int = Field(5, ge=1, le=100)
     section: str | None = Field(None, pattern=SECTION_PATTERN)

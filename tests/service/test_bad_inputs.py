@@ -123,12 +123,20 @@ CASES = {
         422,
         "place_id",
     ),
-    "unknown meta field": (
+    "bad section": (
         GOOD_IMAGE,
         ("p.bin", GOOD_POINTS),
-        json.dumps({**GOOD_META, "colour": 1}),
+        json.dumps({**GOOD_META, "section": "a/b"}),
         422,
-        "colour",
+        "section",
+    ),
+    "nan pose": (GOOD_IMAGE, ("p.bin", GOOD_POINTS), '{"section": "bad", "x": NaN, "y": 0}', 422, "finite"),
+    "non-numeric pose": (
+        GOOD_IMAGE,
+        ("p.bin", GOOD_POINTS),
+        json.dumps({**GOOD_META, "x": "east"}),
+        422,
+        "x",
     ),
     "bad timestamp": (
         GOOD_IMAGE,

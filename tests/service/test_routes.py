@@ -250,3 +250,13 @@ def test_service_descriptor_equals_the_model_on_the_same_frame(reader, tiny_chec
     np.testing.assert_allclose(reader.descriptor(image_bytes, points_bytes), direct, atol=1e-5)
     no_lfm = embedder.embed([np.ascontiguousarray(image)], [points], [None])[0]
     assert not np.allclose(direct, no_lfm, atol=1e-5)  # the default rig really fed the model
+
+
+def test_unknown_meta_keys_are_ignored_and_sections_may_have_spaces(operator, reader):
+    image, points = synthetic_frame(800)
+    meta = {"place_id": "extra-1", "section": "map A", "x": 1.0, "y": 2.0, "condition": "sun", "frame": 7}
+    assert operator.enroll(image, points, meta)["status"] == "created"
+    assert {"section": "map A", "places": 1} in reader.sections()
+    assert reader.query(image, points, k=1, section="map A")["results"][0]["place_id"] == "extra-1"
+    operator.delete_section("map A")
+    assert "map A" not in {s["section"] for s in reader.sections()}
