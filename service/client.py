@@ -277,3 +277,78 @@ def _error(response: httpx.Response) -> APIError:
             body,
         )
     return APIError(response.status_code, response.reason_phrase, response.text[:500])
+
+
+class AsyncPRFusionClient:
+    """The query-side subset of :class:`PRFusionClient` for asyncio callers (many queries in flight)."""
+
+    def __init__(
+        self,
+        base_url: str,
+        token: str | None = None,
+        timeout: float = 60.0,
+        transport: httpx.AsyncBaseTransport | None = None,
+    ) -> None:
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.http = httpx.AsyncClient(
+            base_url=base_url.rstrip("/"), headers=headers, timeout=timeout, transport=transport
+        )
+
+    async def __aenter__(self) -> AsyncPRFusionClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self.http.aclose()
+
+    async def _json(self, method: str, path: str, **kwargs: Any) -> dict[str, Any]:
+        response = await self.http.request(method, path, **kwargs)
+        if response.status_code >= 400:
+            raise _error(response)
+        return response.json()
+
+    async def info(self) -> dict[str, Any]:
+        return await self._json("GET", "/v1/info")
+
+    async def enroll_batch(
+        self,
+        frames: Sequence[FramePayload | tuple[ImageInput, PointsInput]],
+        metas: Sequence[dict[str, Any]],
+        replace: bool = False,
+    ) -> dict[str, Any]:
+        payloads = [_as_payload(f) for f in frames]
+        return await self._json(
+            "POST", "/v1/places/batch", params=_replace(replace), files=_files(payloads, metas)
+        )
+
+    async def query(
+        self,
+        image: ImageInput,
+        points: PointsInput,
+        k: int = 5,
+        section: str | None = None,
+        rig_id: str | None = None,
+    ) -> dict[str, Any]:
+        meta = _query_meta(k, section, rig_id)
+        return await self._json("POST", "/v1/query", files=_files([frame_payload(image, points)], [meta]))
+
+    async def query_batch(
+        self,
+        frames: Sequence[FramePayload | tuple[ImageInput, PointsInput]],
+        k: int = 5,
+        section: str | None = None,
+        rig_id: str | None = None,
+    ) -> list[dict[str, Any]]:
+        payloads = [_as_payload(f) for f in frames]
+        metas = [_query_meta(k, section, rig_id)] * len(payloads)
+        return (await self._json("POST", "/v1/query/batch", files=_files(payloads, metas)))["queries"]
+
+    async def query_descriptor(
+        self, descriptor: Sequence[float] | np.ndarray, k: int = 5, section: str | None = None
+    ) -> dict[str, Any]:
+        body: dict[str, Any] = {"descriptor": [float(v) for v in np.asarray(descriptor).ravel()], "k": k}
+        if section is not None:
+            body["section"] = section
+        return await self._json("POST", "/v1/query/descriptor", json=body)

@@ -260,3 +260,26 @@ def test_unknown_meta_keys_are_ignored_and_sections_may_have_spaces(operator, re
     assert reader.query(image, points, k=1, section="map A")["results"][0]["place_id"] == "extra-1"
     operator.delete_section("map A")
     assert "map A" not in {s["section"] for s in reader.sections()}
+
+
+def test_async_client_runs_concurrent_queries(operator, live):
+    import asyncio
+
+    from service.client import AsyncPRFusionClient
+    from tests.service.conftest import TOKENS
+
+    frames = [synthetic_frame(850 + i) for i in range(4)]
+    operator.enroll_batch(
+        frames, [{"place_id": f"async-{i}", "section": "async", "x": 0, "y": 0} for i in range(4)]
+    )
+
+    async def run():
+        async with AsyncPRFusionClient(live.url, TOKENS["reader"]) as client:
+            answers = await asyncio.gather(*(client.query(*f, k=1, section="async") for f in frames))
+            with pytest.raises(APIError) as denied:
+                await client.enroll_batch(frames[:1], [{"section": "async", "x": 0, "y": 0}])
+            return answers, denied.value.status
+
+    answers, status = asyncio.run(run())
+    assert [a["results"][0]["place_id"] for a in answers] == [f"async-{i}" for i in range(4)]
+    assert status == 403
