@@ -283,3 +283,9 @@ def test_async_client_runs_concurrent_queries(operator, live):
     answers, status = asyncio.run(run())
     assert [a["results"][0]["place_id"] for a in answers] == [f"async-{i}" for i in range(4)]
     assert status == 403
+
+
+def test_problem_body_names_the_request_id(http):
+    response = http.get("/v1/info", headers={"X-Request-ID": "trace-0001-abcd"})
+    assert response.status_code == 401
+    assert response.json()["request_id"] == "trace-0001-abcd" == response.headers["x-request-id"]

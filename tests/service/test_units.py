@@ -195,3 +195,19 @@ def test_not_ready_is_503(tmp_path):
     ready, info = asyncio.run(fetch())
     assert ready.status_code == 503 and info.status_code == 503
     assert ready.json()["type"].endswith("not-ready")
+
+
+def test_json_log_lines_carry_the_request_id():
+    import json
+    import logging
+
+    from service.observability import JsonFormatter, request_id_var
+
+    token = request_id_var.set("req-12345678")
+    try:
+        record = logging.LogRecord("prfusion.access", logging.INFO, __file__, 1, "request", (), None)
+        record.status = 201
+        line = json.loads(JsonFormatter().format(record))
+    finally:
+        request_id_var.reset(token)
+    assert line["request_id"] == "req-12345678" and line["status"] == 201 and line["level"] == "info"
