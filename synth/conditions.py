@@ -73,7 +73,7 @@ class Condition:
     lit_window_share: float = 0.3
     # image degradations
     contrast: float = 1.0  # < 1 flattens towards the mean
-    noise_sigma: float = 0.006  # sensor read noise (fraction of full scale)
+    noise_sigma: float = 0.006  # read noise, fraction of full scale after the tone curve
     shot_noise: float = 0.0
     rain_streaks: int = 0
     snow_specks: int = 0
@@ -166,7 +166,7 @@ def condition_for(name: str, rng: np.random.Generator, season: str | None = None
             base,
             sun_intensity=0.0,
             shadows=False,
-            ambient=0.025,
+            ambient=0.015,
             ambient_colour=(0.5, 0.6, 1.0),
             sky_horizon=(0.05, 0.05, 0.08),
             sky_zenith=(0.01, 0.01, 0.03),
@@ -174,7 +174,7 @@ def condition_for(name: str, rng: np.random.Generator, season: str | None = None
             lit_window_share=rng.uniform(0.2, 0.4),
             noise_sigma=0.02,
             shot_noise=0.02,
-            exposure=1.6,
+            exposure=1.3,
         )
     else:  # pragma: no cover - CONDITIONS and this chain are kept in step
         raise AssertionError(name)
@@ -216,13 +216,18 @@ def degrade_image(linear_rgb: np.ndarray, cond: Condition, rng: np.random.Genera
     if cond.shot_noise:
         shot = rng.standard_normal(img.shape, dtype=np.float32) * np.sqrt(np.clip(img, 0, None))
         img = img + shot * np.float32(cond.shot_noise)
-    img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(cond.noise_sigma)
-    return tone_map(img)
+    display = np.clip(img, 0.0, 1.0) ** np.float32(1 / 2.2)
+    display += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(cond.noise_sigma)
+    return to_uint8(display)
 
 
 def tone_map(linear_rgb: np.ndarray) -> np.ndarray:
     """Linear light → display uint8 (gamma 2.2)."""
-    return (np.clip(linear_rgb, 0.0, 1.0) ** (1 / 2.2) * 255.0 + 0.5).astype(np.uint8)
+    return to_uint8(np.clip(linear_rgb, 0.0, 1.0) ** (1 / 2.2))
+
+
+def to_uint8(display: np.ndarray) -> np.ndarray:
+    return (np.clip(display, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 
 
 def degrade_scan(

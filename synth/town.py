@@ -212,7 +212,8 @@ def make_road_network(rng: np.random.Generator, grid: int) -> RoadNetwork:
 
     for removed in [edges[k] for k in rng.permutation(len(edges))[: len(edges) // 6]]:
         trial = [x for x in edges if x != removed]  # remove some roads, keeping the town connected
-        if _connected(len(nodes), trial):
+        degree = np.bincount(np.array(trial).ravel(), minlength=len(nodes))
+        if degree[list(removed)].min() >= 2 and _connected(len(nodes), trial):  # and without dead ends
             edges = trial
     blocks = [(i, j) for j in range(grid - 1) for i in range(grid - 1)]
     for k in rng.permutation(len(blocks))[: max(1, len(blocks) // 5)]:  # diagonals across blocks
@@ -241,6 +242,27 @@ def make_road_network(rng: np.random.Generator, grid: int) -> RoadNetwork:
 
 
 # --- placement helpers ----------------------------------------------------------------------------
+
+
+class RoadClearance:
+    """Distance from points to the centre lines of all roads but one's own, so kerb-side objects of
+    one road (poles, trees, parked cars) never end up on another road near a junction."""
+
+    def __init__(self, roads: RoadNetwork):
+        self.a = np.concatenate([p[:-1] for p in roads.polylines])
+        self.b = np.concatenate([p[1:] for p in roads.polylines])
+        self.edge = np.concatenate([np.full(len(p) - 1, e) for e, p in enumerate(roads.polylines)])
+
+    def distance(self, points: np.ndarray, own_edge: int) -> np.ndarray:
+        points = np.atleast_2d(points)
+        other = self.edge != own_edge
+        a, d = self.a[other], self.b[other] - self.a[other]
+        t = np.clip(((points[:, None] - a) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0.0, 1.0)
+        return np.linalg.norm(points[:, None] - (a + t[..., None] * d), axis=-1).min(axis=1)
+
+    def clear(self, point: np.ndarray, own_edge: int, margin: float = 0.8) -> bool:
+        """True if ``point`` is off every other road's asphalt by at least ``margin``."""
+        return bool(self.distance(point, own_edge)[0] > ROAD_HALF_WIDTH + margin)
 
 
 def resample_polyline(p: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -345,8 +367,9 @@ class Town:
         builder = MeshBuilder()
         _add_ground(builder, roads, lo, hi)
         n_buildings = _add_buildings(builder, roads, occupancy, rng)
-        lamps = _add_street_furniture(builder, roads, occupancy, rng)
-        trees = _plan_trees(roads, occupancy, rng)
+        clearance = RoadClearance(roads)
+        lamps = _add_street_furniture(builder, roads, clearance, rng)
+        trees = _plan_trees(roads, occupancy, clearance, rng)
         for k, tree in enumerate(trees):
             v, f = prism(tree.position, 0.18, 0.0, tree.trunk_height + 0.6 * tree.crown_radius, sides=5)
             builder.add(v, f, Material.TRUNK, (0.30, 0.22, 0.15), object_id=k)
@@ -356,7 +379,7 @@ class Town:
                     tree.position, tree.crown_radius, tree.trunk_height * 0.6, top, 8, top_radius=0.0
                 )
                 builder.add(v, f, Material.FOLIAGE, CONIFER_COLOUR, object_id=k)
-        parking = _plan_parking(roads)
+        parking = _plan_parking(roads, clearance)
         return cls(
             seed=seed,
             roads=roads,
@@ -508,7 +531,9 @@ def _add_building(builder, centre, size, yaw, style_id, rng, object_id, max_floo
     )
 
 
-def _add_street_furniture(builder: MeshBuilder, roads: RoadNetwork, occupancy: Occupancy, rng) -> np.ndarray:
+def _add_street_furniture(
+    builder: MeshBuilder, roads: RoadNetwork, clearance: RoadClearance, rng
+) -> np.ndarray:
     """Street lights, utility poles, signs near intersections, and fences along some frontages."""
     lamps = []
     for e, poly in enumerate(roads.polylines):
@@ -520,6 +545,9 @@ def _add_street_furniture(builder: MeshBuilder, roads: RoadNetwork, occupancy: O
             nrm = left_normal(tan[k]) * light_side
             base = pts[k] + nrm * FURNITURE_OFFSET
             h = rng.uniform(6.5, 8.0)
+            s += rng.uniform(22.0, 40.0)
+            if not clearance.clear(base - nrm * 1.6, e):  # the lamp head overhangs the road
+                continue
             builder.add(*prism(base, 0.12, 0.0, h, sides=6), Material.POLE, (0.35, 0.36, 0.38), object_id=e)
             head = base - nrm * 1.6
             arm_c = (base + head) / 2
@@ -529,24 +557,27 @@ def _add_street_furniture(builder: MeshBuilder, roads: RoadNetwork, occupancy: O
             v, f, _ = box(head, (0.7, 0.35), h - 0.35, h - 0.1, yaw)
             builder.add(v, f, Material.LAMP, (0.85, 0.85, 0.75), object_id=e)
             lamps.append([head[0], head[1], h - 0.4])
-            s += rng.uniform(22.0, 40.0)
         if rng.random() < 0.5:  # utility poles on the other side, irregular
             s = rng.uniform(5.0, 15.0)
             while s < len(pts) - 5:
                 k = int(s)
                 base = pts[k] - left_normal(tan[k]) * light_side * (FURNITURE_OFFSET + 0.6)
+                s += rng.uniform(15.0, 45.0)
+                if not clearance.clear(base, e):
+                    continue
                 builder.add(
                     *prism(base, 0.16, 0.0, rng.uniform(8.0, 10.0), sides=6),
                     Material.POLE,
                     (0.40, 0.32, 0.24),
                     object_id=e,
                 )
-                s += rng.uniform(15.0, 45.0)
         for end in (0, -1):  # signs near each end, right-hand side of traffic arriving there
             if rng.random() < 0.6 and len(pts) > 30:
                 k = 10 if end == 0 else len(pts) - 11
                 nrm = left_normal(tan[k]) * (1.0 if end == 0 else -1.0)
                 base = pts[k] - nrm * FURNITURE_OFFSET
+                if not clearance.clear(base, e):
+                    continue
                 builder.add(
                     *prism(base, 0.05, 0.0, 2.6, sides=4), Material.POLE, (0.6, 0.6, 0.62), object_id=e
                 )
@@ -563,6 +594,8 @@ def _add_street_furniture(builder: MeshBuilder, roads: RoadNetwork, occupancy: O
                 nrm = left_normal(tan[k]) * side
                 c0 = pts[k] + nrm * (SIDEWALK_HALF_WIDTH + 0.3)
                 c1 = pts[min(k + 2, len(pts) - 1)] + nrm * (SIDEWALK_HALF_WIDTH + 0.3)
+                if not clearance.clear(c0, e, margin=2.0):
+                    continue
                 seg = c1 - c0
                 yaw = float(np.arctan2(seg[1], seg[0]))
                 v, f, _ = box((c0 + c1) / 2, (np.linalg.norm(seg) + 0.05, 0.06), 0.0, fence_h, yaw)
@@ -572,22 +605,18 @@ def _add_street_furniture(builder: MeshBuilder, roads: RoadNetwork, occupancy: O
     return np.asarray(lamps, dtype=np.float64).reshape(-1, 3)
 
 
-def _plan_trees(roads: RoadNetwork, occupancy: Occupancy, rng) -> list[Tree]:
+def _plan_trees(roads: RoadNetwork, occupancy: Occupancy, clearance: RoadClearance, rng) -> list[Tree]:
     """Street trees on some roads' sidewalks and clumps in the empty lots behind them."""
     trees: list[Tree] = []
 
     def add(pos: np.ndarray, street: bool) -> None:
-        trees.append(
-            Tree(
-                position=pos,
-                trunk_height=rng.uniform(2.0, 3.5),
-                crown_radius=rng.uniform(1.6, 3.0) if street else rng.uniform(2.0, 4.0),
-                conifer=bool(rng.random() < (0.1 if street else 0.35)),
-                seed=int(rng.integers(1 << 30)),
-            )
-        )
+        conifer = bool(rng.random() < (0.1 if street else 0.35))
+        radius = rng.uniform(1.6, 3.0) if street else rng.uniform(2.0, 4.0)
+        if street and conifer:
+            radius *= 0.6  # a cone's wide base would hang over the parking lane
+        trees.append(Tree(pos, rng.uniform(2.0, 3.5), radius, conifer, int(rng.integers(1 << 30))))
 
-    for poly in roads.polylines:
+    for e, poly in enumerate(roads.polylines):
         pts, tan = resample_polyline(poly, 1.0)
         for side in (-1.0, 1.0):
             if rng.random() < 0.5:
@@ -595,29 +624,36 @@ def _plan_trees(roads: RoadNetwork, occupancy: Occupancy, rng) -> list[Tree]:
                 spacing = rng.uniform(8.0, 14.0)
                 while s < len(pts) - 12:
                     k = int(s)
-                    add(pts[k] + left_normal(tan[k]) * side * (FURNITURE_OFFSET + 0.4), street=True)
+                    spot = pts[k] + left_normal(tan[k]) * side * (FURNITURE_OFFSET + 0.4)
+                    if clearance.clear(spot, e, margin=2.5):
+                        add(spot, street=True)
                     s += spacing * rng.uniform(0.8, 1.2)
             s = 10.0
             while s < len(pts) - 10:  # lots left empty by the building planner get a few trees
                 k = int(s)
                 spot = pts[k] + left_normal(tan[k]) * side * (BUILDING_SETBACK + rng.uniform(3.0, 12.0))
-                if rng.random() < 0.5 and occupancy.rect_free(spot, (4.0, 4.0), 0.0):
+                if (
+                    rng.random() < 0.5
+                    and occupancy.rect_free(spot, (4.0, 4.0), 0.0)
+                    and clearance.clear(spot, e, 4.0)
+                ):
                     add(spot, street=False)
                     occupancy.mark_rect(spot, (4.0, 4.0), 0.0)
                 s += rng.uniform(5.0, 9.0)
     return trees
 
 
-def _plan_parking(roads: RoadNetwork) -> list[ParkingSlot]:
+def _plan_parking(roads: RoadNetwork, clearance: RoadClearance) -> list[ParkingSlot]:
+    """Kerb-side slots every 6 m, away from junctions and from the lanes of any other road."""
     slots = []
-    for poly in roads.polylines:
+    for e, poly in enumerate(roads.polylines):
         pts, tan = resample_polyline(poly, 1.0)
         for side in (-1.0, 1.0):
             for k in range(int(INTERSECTION_CLEARANCE) + 2, len(pts) - int(INTERSECTION_CLEARANCE) - 2, 6):
                 t = tan[k] * side
-                slots.append(
-                    ParkingSlot(pts[k] - left_normal(t) * PARKING_OFFSET, float(np.arctan2(t[1], t[0])))
-                )
+                pos = pts[k] - left_normal(t) * PARKING_OFFSET
+                if clearance.distance(pos, e)[0] > PARKING_OFFSET + 3.0:
+                    slots.append(ParkingSlot(pos, float(np.arctan2(t[1], t[0]))))
     return slots
 
 
@@ -640,7 +676,7 @@ def _add_car(builder: MeshBuilder, pos, yaw, colour, rng, object_id: int) -> Non
 
 def plan_route(roads: RoadNetwork, length_m: float, rng: np.random.Generator) -> np.ndarray:
     """A drive along the roads of at least ``length_m``: a walk preferring roads not yet driven and
-    avoiding U-turns, with corners rounded. Returns the centre-line polyline (1 m steps)."""
+    avoiding U-turns and sharp turns, with corners rounded. Returns the centre-line polyline (1 m steps)."""
     degree = np.array([len(roads.neighbours(i)) for i in range(len(roads.nodes))])
     centre = roads.nodes.mean(0)
     candidates = np.flatnonzero(degree >= 3)
@@ -654,7 +690,10 @@ def plan_route(roads: RoadNetwork, length_m: float, rng: np.random.Generator) ->
             d0 = path[1] - path[0]
             d0 = d0 / np.linalg.norm(d0)
             turn = 1.0 if heading is None else float(heading @ d0)  # 1 straight, -1 U-turn
-            score = -3.0 * driven.get(e, 0) + 0.6 * turn + rng.uniform(0, 1.0) - (5.0 if turn < -0.8 else 0.0)
+            score = (
+                -3.0 * driven.get(e, 0) + 0.6 * turn + rng.uniform(0, 1.0) - (10.0 if turn < -0.3 else 0.0)
+            )
+            score -= 4.0 if degree[other] == 1 else 0.0  # dead ends force a U-turn
             options.append((score, e, other, path))
         _, e, other, path = max(options, key=lambda o: o[0])
         driven[e] = driven.get(e, 0) + 1
@@ -663,7 +702,7 @@ def plan_route(roads: RoadNetwork, length_m: float, rng: np.random.Generator) ->
         end_dir = path[-1] - path[-2]
         heading, node = end_dir / np.linalg.norm(end_dir), other
     route, _ = resample_polyline(np.concatenate(pieces), 1.0)
-    return smooth_polyline(route, window=13)
+    return smooth_polyline(route, window=21)
 
 
 def smooth_polyline(p: np.ndarray, window: int) -> np.ndarray:

@@ -58,7 +58,7 @@ def test_road_network_is_not_a_perfect_grid(town):
     assert curved >= 2
     assert diagonal >= 1
     degrees = np.bincount(np.array(roads.edges).ravel(), minlength=len(roads.nodes))
-    assert degrees.min() >= 1 and len(set(degrees.tolist())) >= 3  # dead ends / T / X junctions vary
+    assert degrees.min() >= 2 and len(set(degrees.tolist())) >= 3  # no dead ends; corners, T, X junctions
 
 
 def test_buildings_repeat_a_few_styles_with_varied_geometry(town):
@@ -132,3 +132,17 @@ def test_route_follows_the_roads_and_is_long_enough(town):
     assert _distance_to_roads(route, town).max() < ROAD_HALF_WIDTH - 2.0
     # it covers distinct places rather than circling one block
     assert np.ptp(route, axis=0).max() > 80.0
+
+
+def test_nothing_stands_in_the_driving_lanes(town):
+    """Poles, trees, fences and parked cars keep out of every road's lanes (±5.4 m: the query lane
+    offsets plus half a car), including near junctions where another road's kerb comes close."""
+    mesh = town.scene_mesh("summer", "drive_a")
+    solid = np.isin(
+        mesh.material,
+        [Material.POLE, Material.SIGN, Material.TRUNK, Material.FOLIAGE, Material.FENCE, Material.CAR_BODY],
+    )
+    verts = mesh.vertices[mesh.triangles[solid]].reshape(-1, 3)
+    low = verts[verts[:, 2] < 2.5][:, :2]  # what a car or its camera could run into
+    assert len(low) > 1000
+    assert _distance_to_roads(low, town).min() > 5.4
