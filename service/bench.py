@@ -1,8 +1,9 @@
 """`prfusion bench http [--json]`: the service end to end over loopback HTTP, in one run.
 
-Starts its own server process (fresh data directory, the shipped checkpoint unless --checkpoint),
-enrolls a SynthTown database run with batch enrollment, then measures query latency (p50/p99) and
-throughput at 1, 4 and 16 concurrent clients. Payloads are encoded before timing starts, so the
+Starts its own server process per micro-batch size compared (fresh data directory, the shipped
+checkpoint unless --checkpoint), enrolls a SynthTown database run with batch enrollment, then
+measures query latency (p50/p99) and throughput at 1, 4 and 16 concurrent clients, interleaving the
+servers level by level. Payloads are encoded before timing starts, so the
 numbers are the server's (decode + model + search + HTTP), not the client's encoding.
 """
 
@@ -158,45 +159,44 @@ def measure_enroll(client: PRFusionClient, frames: list[FramePayload], metas: li
     }
 
 
-def bench_server(args: argparse.Namespace, micro_batch: int, levels: list[int], payloads: tuple) -> dict:
-    """One server with ``micro_batch``: batch enrollment, then every concurrency level."""
-    db_frames, metas, query_frames = payloads
-    with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as data_dir:
-        server = Server(args.checkpoint, Path(data_dir), micro_batch)
-        try:
-            with PRFusionClient(server.url, server.token, timeout=300) as client:
-                client.wait_ready(timeout=300)
-                info = client.info()
-                enroll = measure_enroll(client, db_frames, metas, args.batch)
-                measure_queries(server.url, server.token, query_frames[:2], 1, 2)  # warm-up
-                results = [
-                    measure_queries(server.url, server.token, query_frames, c, max(args.queries, 2 * c))
-                    for c in tqdm(levels, desc=f"micro-batch {micro_batch}", file=sys.stderr)
-                ]
-        finally:
-            server.stop()
+def _ratio(results: list[dict]) -> tuple[str, float | None]:
     by_clients = {r["clients"]: r for r in results}
-    top = max(levels)
-    ratio = None
-    if 1 in by_clients and by_clients[1]["throughput_qps"]:
-        ratio = round(by_clients[top]["throughput_qps"] / by_clients[1]["throughput_qps"], 2)
-    return {
-        "micro_batch": micro_batch,
-        "info": info,
-        "batch_enroll": enroll,
-        "queries": results,
-        f"throughput_ratio_{top}_vs_1": ratio,
-    }
+    top = max(by_clients)
+    base = by_clients.get(1, {}).get("throughput_qps")
+    return f"throughput_ratio_{top}_vs_1", (
+        round(by_clients[top]["throughput_qps"] / base, 2) if base else None
+    )
 
 
 def run(args: argparse.Namespace) -> dict:
+    """One server per micro-batch size, all up at once; each level is measured on every server in
+    turn, so a change in the machine's load hits the settings being compared alike."""
     levels = [int(c) for c in args.clients.split(",") if c.strip()]
     sizes = [int(b) for b in args.micro_batch.split(",") if b.strip()]
-    payloads = _synthtown_payloads(args.seed, args.frames)
-    runs = [bench_server(args, size, levels, payloads) for size in sizes]
-    info = runs[0].pop("info")
-    for extra in runs[1:]:
-        extra.pop("info")
+    db_frames, metas, query_frames = _synthtown_payloads(args.seed, args.frames)
+    with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as root:
+        servers = [Server(args.checkpoint, Path(root) / f"mb{size}", size) for size in sizes]
+        try:
+            runs = []
+            for size, server in zip(sizes, servers, strict=True):
+                with PRFusionClient(server.url, server.token, timeout=300) as client:
+                    client.wait_ready(timeout=300)
+                    info = client.info()
+                    enroll = measure_enroll(client, db_frames, metas, args.batch)
+                measure_queries(server.url, server.token, query_frames[:2], 1, 2)  # warm-up
+                runs.append({"micro_batch": size, "batch_enroll": enroll, "queries": []})
+            for clients in tqdm(levels, desc="query levels", file=sys.stderr):
+                for result, server in zip(runs, servers, strict=True):
+                    total = max(args.queries, 2 * clients)
+                    result["queries"].append(
+                        measure_queries(server.url, server.token, query_frames, clients, total)
+                    )
+        finally:
+            for server in servers:
+                server.stop()
+    for result in runs:
+        key, value = _ratio(result["queries"])
+        result[key] = value
     return {
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, no GPU",
         "load_average_1m": round(os.getloadavg()[0], 2),
@@ -204,7 +204,7 @@ def run(args: argparse.Namespace) -> dict:
         "checkpoint_sha256": info["checkpoint_sha256"][:16],
         "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped default",
         "index": f"{info.get('index_backend')}/{info.get('index_type')}",
-        "points_per_frame": int(np.mean([len(f.points) // 16 for f in payloads[2]])),
+        "points_per_frame": int(np.mean([len(f.points) // 16 for f in query_frames])),
         "runs": runs,
     }
 

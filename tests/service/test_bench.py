@@ -1,0 +1,23 @@
+"""`prfusion bench http` end to end on a tiny model: every level answered, no errors, shapes right."""
+
+from __future__ import annotations
+
+import argparse
+
+from service import bench
+
+
+def test_bench_runs_every_level_without_errors(tiny_checkpoint):
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    flags = ["--checkpoint", str(tiny_checkpoint), "--frames", "4", "--queries", "4", "--clients", "1,2"]
+    args = parser.parse_args([*flags, "--micro-batch", "4", "--batch", "2"])
+    report = bench.run(args)
+    assert report["model"] == "prfusion++"
+    assert [r["micro_batch"] for r in report["runs"]] == [4]
+    for result in report["runs"]:
+        assert result["batch_enroll"]["frames"] == 4 and result["batch_enroll"]["batch"] == 2
+        assert [q["clients"] for q in result["queries"]] == [1, 2]
+        assert all(q["errors"] == 0 and q["queries"] == 4 for q in result["queries"])
+        assert all(q["p99_ms"] >= q["p50_ms"] > 0 for q in result["queries"])
+        assert result["throughput_ratio_2_vs_1"] is not None
