@@ -8,7 +8,7 @@ configured the service runs open, which the CLI only allows on a loopback addres
 from __future__ import annotations
 
 import hmac
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 
 from fastapi import Request
 
@@ -47,12 +47,12 @@ def bearer_token(request: Request) -> str | None:
     return token.strip()
 
 
-def require_role(minimum: str) -> Callable[[Request], str]:
+def require_role(minimum: str) -> Callable[[Request], Awaitable[str]]:
     """A FastAPI dependency: 401 without a known token, 403 when its role ranks below ``minimum``."""
     if minimum not in ROLE_RANK:
         raise ValueError(f"unknown role {minimum!r}")
 
-    def dependency(request: Request) -> str:
+    async def dependency(request: Request) -> str:  # async: no thread-pool hop for a dict lookup
         keyring: KeyRing = request.app.state.keyring
         if not keyring.enabled:
             return "admin"

@@ -13,11 +13,11 @@ require_operator = require_role("operator")
 require_admin = require_role("admin")
 
 
-def service_state(request: Request) -> ServiceState:
+async def service_state(request: Request) -> ServiceState:  # async deps run on the loop, not a thread
     return request.app.state.service
 
 
-def ready_service(state: ServiceState = Depends(service_state)) -> ServiceState:
+async def ready_service(state: ServiceState = Depends(service_state)) -> ServiceState:
     state.require_ready()
     return state
 
