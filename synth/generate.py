@@ -6,10 +6,11 @@ depend on thread scheduling or on which other runs are rendered: the same seed g
 
 from __future__ import annotations
 
+import multiprocessing
 import shutil
 import time
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -137,6 +138,29 @@ def render_dataset(
             yield (run, i, *synth.render_frame(renderer, run, i))
 
 
+CHUNK_FRAMES = 10  # frames per task handed to a render process
+
+# Per-process state of the render workers (each plans the same SynthTown from the seed).
+_worker: dict = {}
+
+
+def _init_worker(seed: int, frames: int, conditions: tuple[str, ...], out: str) -> None:
+    _worker.clear()
+    _worker.update(synth=SynthTown.plan(seed, frames, conditions), out=Path(out), run=None, renderer=None)
+
+
+def _render_chunk(run_index: int, frame_indices: list[int], nthreads: int = 1) -> int:
+    """Render and write some frames of one run (in a worker process, or inline)."""
+    synth: SynthTown = _worker["synth"]
+    run = synth.runs[run_index]
+    if _worker["run"] != run_index:  # one scene at a time: tasks arrive run by run
+        _worker.update(run=run_index, renderer=synth.renderer(run, nthreads=nthreads))
+    for i in frame_indices:
+        image, points = synth.render_frame(_worker["renderer"], run, i)
+        write_frame(_worker["out"] / run.name, i, image, points)
+    return len(frame_indices)
+
+
 def generate(
     seed: int,
     out: str | Path,
@@ -145,27 +169,42 @@ def generate(
     workers: int = 2,
     progress: bool = True,
 ) -> dict:
-    """Render the benchmark for ``seed`` into ``out``; returns a summary (frames, seconds, frames/s)."""
+    """Render the benchmark for ``seed`` into ``out``; returns a summary (frames, seconds, frames/s).
+
+    ``workers`` > 1 renders in that many processes (open3d holds the GIL while it casts rays, so
+    threads would not overlap); each plans the same town from the seed, so the bytes do not depend
+    on ``workers``.
+    """
     start = time.perf_counter()
     out = Path(out)
     synth = SynthTown.plan(seed, frames, conditions)
+    conditions = tuple(conditions)
+    for run in synth.runs:
+        run_dir = out / run.name
+        for sub in (IMAGES_DIR, POINTS_DIR):  # stale frames of an earlier, longer render
+            shutil.rmtree(run_dir / sub, ignore_errors=True)
+        write_poses(run_dir, run.poses, run.timestamps)
+    tasks = [
+        (r, list(range(k, min(k + CHUNK_FRAMES, len(run.poses)))))
+        for r, run in enumerate(synth.runs)
+        for k in range(0, len(run.poses), CHUNK_FRAMES)
+    ]
     total = sum(len(r.poses) for r in synth.runs)
     bar = tqdm(total=total, desc=f"synthtown seed {seed}", unit="frame", disable=not progress)
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        for run in synth.runs:
-            run_dir = out / run.name
-            for sub in (IMAGES_DIR, POINTS_DIR):  # stale frames of an earlier, longer render
-                shutil.rmtree(run_dir / sub, ignore_errors=True)
-            renderer = synth.renderer(run)
-
-            def one(i: int, run: RunPlan = run, renderer=renderer, run_dir: Path = run_dir) -> int:
-                image, points = synth.render_frame(renderer, run, i)
-                write_frame(run_dir, i, image, points)
-                return len(points)
-
-            for _ in pool.map(one, range(len(run.poses))):
-                bar.update(1)
-            write_poses(run_dir, run.poses, run.timestamps)
+    if workers <= 1:
+        _worker.clear()
+        _worker.update(synth=synth, out=out, run=None, renderer=None)
+        for r, chunk in tasks:
+            bar.update(_render_chunk(r, chunk, nthreads=0))
+        _worker.clear()
+    else:
+        context = multiprocessing.get_context("spawn")  # fresh interpreters: no forked TBB/embree state
+        initargs = (seed, frames, conditions, str(out))
+        with ProcessPoolExecutor(
+            workers, mp_context=context, initializer=_init_worker, initargs=initargs
+        ) as pool:
+            for done in as_completed([pool.submit(_render_chunk, r, chunk) for r, chunk in tasks]):
+                bar.update(done.result())
     bar.close()
     write_calib(out, SYNTHTOWN_CALIBRATION)
     extra = {
