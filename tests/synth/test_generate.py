@@ -21,7 +21,7 @@ FRAMES = 5
 @pytest.fixture(scope="module")
 def dataset_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("synthtown") / "town21"
-    generate(21, out, frames=FRAMES, conditions=CONDITIONS, workers=2, progress=False)
+    generate(21, out, frames=FRAMES, conditions=CONDITIONS, workers=1, progress=False)
     return out
 
 
@@ -58,9 +58,9 @@ def test_layout_and_manifest(dataset_dir):
 
 def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
     kwargs = dict(frames=2, conditions=("sun", "snow"), progress=False)
-    generate(5, tmp_path / "a", workers=2, **kwargs)
-    generate(5, tmp_path / "b", workers=1, **kwargs)  # thread count must not matter
-    generate(6, tmp_path / "c", workers=2, **kwargs)
+    generate(5, tmp_path / "a", workers=2, **kwargs)  # two render processes
+    generate(5, tmp_path / "b", workers=1, **kwargs)  # in-process: the worker count must not matter
+    generate(6, tmp_path / "c", workers=1, **kwargs)
     a, b, c = (_all_files(tmp_path / x) for x in "abc")
     assert a.keys() == b.keys() and len(a) == 2 + 3 * (1 + 2 * 2)
     for name in a:
@@ -70,8 +70,8 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
 
 
 def test_rerender_into_the_same_directory_drops_stale_frames(tmp_path):
-    generate(5, tmp_path, frames=3, conditions=("sun",), progress=False)
-    generate(5, tmp_path, frames=2, conditions=("sun",), progress=False)
+    generate(5, tmp_path, frames=3, conditions=("sun",), workers=1, progress=False)
+    generate(5, tmp_path, frames=2, conditions=("sun",), workers=1, progress=False)
     assert len(list((tmp_path / "q_sun" / "images").iterdir())) == 2
 
 
@@ -119,7 +119,20 @@ def test_queries_revisit_database_places_from_other_positions():
 def test_cli_writes_dataset_and_prints_summary(tmp_path, capsys):
     out = tmp_path / "cli"
     rc = prfusion(
-        ["synth", "--seed", "3", "--out", str(out), "--frames", "2", "--conditions", "night", "--quiet"]
+        [
+            "synth",
+            "--seed",
+            "3",
+            "--out",
+            str(out),
+            "--frames",
+            "2",
+            "--conditions",
+            "night",
+            "--quiet",
+            "--workers",
+            "1",
+        ]
     )
     assert rc == 0
     summary = capsys.readouterr().out
