@@ -9,7 +9,7 @@ from synth.generate import DEFAULT_FRAMES, generate
 
 
 def _conditions(text: str) -> tuple[str, ...]:
-    names = tuple(c.strip() for c in text.split(",") if c.strip())
+    names = tuple(dict.fromkeys(c.strip() for c in text.split(",") if c.strip()))  # drop repeats
     unknown = [c for c in names if c not in CONDITIONS]
     if unknown or not names:
         raise argparse.ArgumentTypeError(
@@ -43,7 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=CONDITIONS,
         help=f"query conditions, comma-separated (default: all of {','.join(CONDITIONS)})",
     )
-    parser.add_argument("--workers", type=_positive, default=2, help="render threads (default 2)")
+    parser.add_argument(
+        "--workers", type=_positive, default=2, help="render processes (default 2; 1 renders in-process)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -61,6 +61,8 @@ class SynthTown:
         unknown = [c for c in conditions if c not in CONDITIONS]
         if unknown:
             raise ValueError(f"unknown condition(s) {unknown}; choose from {', '.join(CONDITIONS)}")
+        if len(set(conditions)) != len(conditions):
+            raise ValueError(f"conditions repeat ({', '.join(conditions)}); each names one query run")
         length = frames * FRAME_SPACING_M + 10.0
         town = Town.from_seed(seed, grid=grid_for(length))
         route = Route(plan_route(town.roads, length, rng_for(seed, "route")))
@@ -166,12 +168,13 @@ def generate(
     out: str | Path,
     frames: int = DEFAULT_FRAMES,
     conditions: tuple[str, ...] = CONDITIONS,
-    workers: int = 2,
+    workers: int = 1,
     progress: bool = True,
 ) -> dict:
     """Render the benchmark for ``seed`` into ``out``; returns a summary (frames, seconds, frames/s).
 
-    ``workers`` > 1 renders in that many processes (open3d holds the GIL while it casts rays, so
+    ``workers`` > 1 renders in that many spawned processes (so a calling script needs the usual
+    ``if __name__ == "__main__":`` guard) (open3d holds the GIL while it casts rays, so
     threads would not overlap); each plans the same town from the seed, so the bytes do not depend
     on ``workers``.
     """

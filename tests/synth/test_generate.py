@@ -143,3 +143,12 @@ def test_cli_writes_dataset_and_prints_summary(tmp_path, capsys):
 def test_cli_rejects_unknown_condition(tmp_path):
     with pytest.raises(SystemExit):
         prfusion(["synth", "--seed", "3", "--out", str(tmp_path), "--conditions", "fog"])
+
+
+def test_plan_rejects_bad_requests():
+    with pytest.raises(ValueError, match="unknown condition"):
+        SynthTown.plan(1, frames=3, conditions=("sun", "hail"))
+    with pytest.raises(ValueError, match="repeat"):
+        SynthTown.plan(1, frames=3, conditions=("sun", "sun"))
+    with pytest.raises(ValueError, match="at least 1"):
+        SynthTown.plan(1, frames=0)
