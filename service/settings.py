@@ -43,7 +43,9 @@ class Settings(BaseSettings):
     micro_batch_wait_ms: float = Field(4.0, ge=0.0)
     workers: int = Field(1, ge=1, le=8)  # inference worker threads sharing the one model
     preprocess_workers: int = Field(2, ge=1, le=64)  # threads decoding uploads and preprocessing frames
-    torch_threads: int = Field(0, ge=0)  # 0: all cores of this machine
+    # 1 by default: on the 2-core reference box one core runs the model while the other decodes and
+    # preprocesses the next frames; 2 threads measured slower there (docs/BENCHMARKS.md, HTTP). 0: all cores.
+    torch_threads: int = Field(1, ge=0)
     faiss_threads: int = Field(1, ge=0)
 
     log_level: str = "info"
