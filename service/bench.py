@@ -159,6 +159,18 @@ def measure_enroll(client: PRFusionClient, frames: list[FramePayload], metas: li
     }
 
 
+def batch_counters(url: str) -> tuple[float, float]:
+    """(frames, forward passes) so far, from the server's /metrics batch-size histogram."""
+    import httpx
+
+    values = {"sum": 0.0, "count": 0.0}
+    for line in httpx.get(f"{url}/metrics", timeout=30).text.splitlines():
+        for key in values:
+            if line.startswith(f"prfusion_inference_batch_size_{key} "):
+                values[key] = float(line.split()[1])
+    return values["sum"], values["count"]
+
+
 def _ratio(results: list[dict]) -> tuple[str, float | None]:
     by_clients = {r["clients"]: r for r in results}
     top = max(by_clients)
@@ -188,9 +200,14 @@ def run(args: argparse.Namespace) -> dict:
             for clients in tqdm(levels, desc="query levels", file=sys.stderr):
                 for result, server in zip(runs, servers, strict=True):
                     total = max(args.queries, 2 * clients)
-                    result["queries"].append(
-                        measure_queries(server.url, server.token, query_frames, clients, total)
+                    frames_before, passes_before = batch_counters(server.url)
+                    level = measure_queries(server.url, server.token, query_frames, clients, total)
+                    frames_after, passes_after = batch_counters(server.url)
+                    passes = passes_after - passes_before
+                    level["frames_per_forward"] = (
+                        round((frames_after - frames_before) / passes, 2) if passes else None
                     )
+                    result["queries"].append(level)
         finally:
             for server in servers:
                 server.stop()
@@ -224,11 +241,13 @@ def main(args: argparse.Namespace) -> int:
             f"micro-batch {result['micro_batch']}: batch enroll {enroll['frames']} frames in batches of "
             f"{enroll['batch']}: {enroll['frames_per_s']} frames/s"
         )
-        print(f"{'clients':>8} {'p50 ms':>9} {'p99 ms':>9} {'queries/s':>10} {'errors':>7}")
+        print(
+            f"{'clients':>8} {'p50 ms':>9} {'p99 ms':>9} {'queries/s':>10} {'frames/pass':>12} {'errors':>7}"
+        )
         for row in result["queries"]:
             print(
                 f"{row['clients']:>8} {row['p50_ms']:>9} {row['p99_ms']:>9} "
-                f"{row['throughput_qps']:>10} {row['errors']:>7}"
+                f"{row['throughput_qps']:>10} {row['frames_per_forward']!s:>12} {row['errors']:>7}"
             )
         key = next(k for k in result if k.startswith("throughput_ratio"))
         print(f"throughput ratio ({key.removeprefix('throughput_ratio_')}): {result[key]}")
