@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 from synth.frame import CONDITIONS
 from synth.generate import DEFAULT_FRAMES, generate
@@ -50,6 +52,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        print(f"prfusion synth: --out {out} exists and is not a directory", file=sys.stderr)
+        return 2
     summary = generate(
         args.seed, args.out, args.frames, args.conditions, args.workers, progress=not args.quiet
     )
