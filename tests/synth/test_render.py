@@ -155,3 +155,30 @@ def test_same_inputs_same_pixels(town_drive):
     b = renderer.camera_image(run.poses[3], cond, rng_for(9))
     np.testing.assert_array_equal(a, b)
     assert a.shape == (240, 320, 3) and a.dtype == np.uint8
+
+
+def test_scan_degradations_by_condition():
+    from synth.conditions import degrade_scan
+
+    n = 200_000
+    ranges = np.full(n, 80.0)
+    intensity = np.full(n, 0.5)
+    hit = np.ones(n, bool)
+    sun = condition_for("sun", rng_for(1))
+    rain = condition_for("rain", rng_for(1))
+    snow = condition_for("snow", rng_for(1))
+    r_sun, _, keep_sun = degrade_scan(ranges, intensity, hit, sun, rng_for(2))
+    r_rain, i_rain, keep_rain = degrade_scan(ranges, intensity, hit, rain, rng_for(2))
+    r_snow, _, keep_snow = degrade_scan(ranges, intensity, hit, snow, rng_for(2))
+    assert keep_sun.mean() > 0.99
+    # rain: base dropout + range-dependent loss at 80 m, noisier ranges, dimmer returns
+    assert keep_rain.mean() == pytest.approx(1 - (rain.dropout + rain.dropout_per_100m * 0.8), abs=0.01)
+    assert np.std(r_rain[keep_rain]) > 2 * np.std(r_sun[keep_sun])
+    assert i_rain[keep_rain].mean() < 0.45
+    # snow: fewer far returns, but flakes return close to the sensor
+    near = keep_snow & (r_snow < 12.0)
+    assert 0.01 < near.mean() < 0.03
+    assert keep_snow.mean() < keep_sun.mean() - 0.1
+    # misses stay misses unless a flake is hit
+    _, _, keep_miss = degrade_scan(ranges, intensity, np.zeros(n, bool), sun, rng_for(3))
+    assert not keep_miss.any()
