@@ -110,6 +110,7 @@ def measure_queries(url: str, token: str, frames: list[FramePayload], clients: i
     """``total`` queries spread over ``clients`` threads, each with its own connection."""
     per_client = max(2, total // clients)
     latencies: list[float] = []
+    server_timings: list[dict[str, float]] = []
     lock = threading.Lock()
     barrier = threading.Barrier(clients + 1)
     errors: list[str] = []
@@ -121,12 +122,13 @@ def measure_queries(url: str, token: str, frames: list[FramePayload], clients: i
                 frame = frames[(index * per_client + j) % len(frames)]
                 started = time.perf_counter()
                 try:
-                    client.query(frame.image, frame.points, k=5, section="bench")
+                    answer = client.query(frame.image, frame.points, k=5, section="bench")
                 except Exception as err:  # recorded, reported, not fatal to the other clients
                     errors.append(str(err))
                     continue
                 with lock:
                     latencies.append(time.perf_counter() - started)
+                    server_timings.append(answer["timing_ms"])
 
     threads = [threading.Thread(target=worker, args=(i,)) for i in range(clients)]
     for thread in threads:
@@ -143,6 +145,12 @@ def measure_queries(url: str, token: str, frames: list[FramePayload], clients: i
         "p50_ms": round(_percentile(latencies, 50) * 1000, 1),
         "p99_ms": round(_percentile(latencies, 99) * 1000, 1),
         "throughput_qps": round(len(latencies) / wall, 2),
+        # medians of the server's own timing_ms: decode (+ rig), descriptor (preprocess + queue + model), search
+        "server_ms": {
+            key: round(float(np.median([t[key] for t in server_timings])), 1)
+            for key in ("decode", "descriptor", "search", "total")
+            if server_timings
+        },
     }
 
 
