@@ -145,7 +145,7 @@ def measure_queries(url: str, token: str, frames: list[FramePayload], clients: i
         "p50_ms": round(_percentile(latencies, 50) * 1000, 1),
         "p99_ms": round(_percentile(latencies, 99) * 1000, 1),
         "throughput_qps": round(len(latencies) / wall, 2),
-        # medians of the server's own timing_ms: decode (+ rig), descriptor (preprocess + queue + model), search
+        # medians of the server's timing_ms: decode (+ rig), descriptor (preprocess + queue + model)
         "server_ms": {
             key: round(float(np.median([t[key] for t in server_timings])), 1)
             for key in ("decode", "descriptor", "search", "total")
