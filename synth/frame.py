@@ -56,7 +56,9 @@ class Run:
         self.poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4)
         self.timestamps = np.asarray(self.timestamps, dtype=np.float64).reshape(-1)
         if len(self.timestamps) != len(self.poses):
-            raise ValueError(f"run {self.name}: {len(self.poses)} poses but {len(self.timestamps)} timestamps")
+            raise ValueError(
+                f"run {self.name}: {len(self.poses)} poses but {len(self.timestamps)} timestamps"
+            )
         if self.frame_ids is None:
             self.frame_ids = [f"{i:06d}" for i in range(len(self.poses))]
 
