@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import platform
 import resource
 import time
@@ -146,12 +147,15 @@ def main(args: argparse.Namespace) -> int:
     frames = dataset_frames(dataset, n) if dataset else synthetic_frames(n)
     if len(frames) < n:
         frames = (frames * (n // len(frames) + 1))[:n]
+    load_before = os.getloadavg()[0]
     results = run_bench(variants, frames, args.threads, args.repeats)
     report = {
         "bench": "model",
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": f"{platform.machine()}, {mp.cpu_count()} CPU cores, no GPU used",
         "torch_threads": args.threads,
+        "load_average_1m_before": round(load_before, 2),
+        "load_average_1m_after": round(os.getloadavg()[0], 2),
         "frames": str(dataset) if dataset else "synthetic 320x240 + 30k points",
         "results": results,
         "ratios_vs_late_fusion": cost_ratios(results),
@@ -173,5 +177,8 @@ def main(args: argparse.Namespace) -> int:
     for name, ratio in report["ratios_vs_late_fusion"].items():
         here, paper = ratio["here_b16"], ratio["paper_a100"]
         print(f"{name}: {here:.2f} here (batch 16) vs {paper:.2f} on the paper's A100")
-    print(f"model bench: {len(results)} variants, {report['machine']}, {args.threads} threads")
+    print(
+        f"model bench: {len(results)} variants, {report['machine']}, {args.threads} threads, "
+        f"load average {report['load_average_1m_before']} -> {report['load_average_1m_after']} (shared)"
+    )
     return 0

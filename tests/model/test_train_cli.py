@@ -1,0 +1,32 @@
+import argparse
+
+import pytest
+
+from model.bench import cost_ratios
+from model.config import load_config
+from model.train import add_arguments, training_settings
+
+
+def _args(*argv):
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return parser.parse_args(["--config", "prfusion++", "--out", "x.pt", *argv])
+
+
+def test_cli_overrides_reach_the_settings():
+    s = training_settings(load_config("prfusion++"), _args("--epochs", "2", "--train-seeds", "11,12"))
+    assert s["epochs"] == 2 and s["train_seeds"] == [11, 12] and s["margin"] == 0.2
+    assert s["positive_m"] == 10.0 and s["negative_m"] == 50.0 and s["lr"] == 1e-3
+
+
+def test_training_on_an_evaluation_town_is_refused():
+    with pytest.raises(ValueError, match="validation/evaluation"):
+        training_settings(load_config("prfusion++"), _args("--train-seeds", "1001,3001"))
+    with pytest.raises(ValueError, match="validation/evaluation"):
+        training_settings(load_config("prfusion++"), _args("--train-seeds", "2001"))
+
+
+def test_cost_ratios_against_late_fusion():
+    rows = [{"variant": "late-fusion", "fps_b16": 100.0}, {"variant": "prfusion++", "fps_b16": 40.0}]
+    ratios = cost_ratios(rows)
+    assert ratios["prfusion++/late-fusion"] == {"here_b16": 0.4, "paper_a100": round(40 / 95, 3)}
