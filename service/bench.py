@@ -1,7 +1,7 @@
 """`prfusion bench http [--json]`: the service end to end over loopback HTTP, in one run.
 
-Starts its own server process per micro-batch size compared (fresh data directory, the shipped
-checkpoint unless --checkpoint), enrolls a SynthTown database run with batch enrollment, then
+Starts one server process per (micro-batch size, torch threads) compared (fresh data directory,
+the shipped checkpoint unless --checkpoint), enrolls a SynthTown database run with batch enrollment, then
 measures query latency (p50/p99) and throughput at 1, 4 and 16 concurrent clients, interleaving the
 servers level by level. Payloads are encoded before timing starts, so the
 numbers are the server's (decode + model + search + HTTP), not the client's encoding.
@@ -45,6 +45,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="8",
         help="server micro-batch sizes to compare, comma separated (1 = no micro-batching), e.g. 1,8",
     )
+    parser.add_argument(
+        "--torch-threads",
+        default="1",
+        help="server torch thread counts to compare, comma separated, e.g. 1,2",
+    )
 
 
 def _free_port() -> int:
@@ -78,7 +83,7 @@ def _synthtown_payloads(seed: int, frames: int) -> tuple[list[FramePayload], lis
 class Server:
     """`prfusion serve` in a child process on a free loopback port with throwaway keys and data."""
 
-    def __init__(self, checkpoint: Path | None, data_dir: Path, micro_batch: int) -> None:
+    def __init__(self, checkpoint: Path | None, data_dir: Path, micro_batch: int, torch_threads: int) -> None:
         self.port = _free_port()
         self.token = secrets.token_urlsafe(16)
         env = {
@@ -86,6 +91,7 @@ class Server:
             "PRFUSION_API_KEYS": f"admin:{self.token}",
             "PRFUSION_LOG_LEVEL": "warning",
             "PRFUSION_MICRO_BATCH_SIZE": str(micro_batch),
+            "PRFUSION_TORCH_THREADS": str(torch_threads),
         }
         command = [sys.executable, str(REPO_ROOT / "prfusion_cli.py"), "serve", "--port", str(self.port)]
         command += ["--data-dir", str(data_dir)]
@@ -192,19 +198,27 @@ def run(args: argparse.Namespace) -> dict:
     """One server per micro-batch size, all up at once; each level is measured on every server in
     turn, so a change in the machine's load hits the settings being compared alike."""
     levels = [int(c) for c in args.clients.split(",") if c.strip()]
-    sizes = [int(b) for b in args.micro_batch.split(",") if b.strip()]
+    variants = [
+        (int(size), int(threads))
+        for threads in args.torch_threads.split(",")
+        if threads.strip()
+        for size in args.micro_batch.split(",")
+        if size.strip()
+    ]
     db_frames, metas, query_frames = _synthtown_payloads(args.seed, args.frames)
     with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as root:
-        servers = [Server(args.checkpoint, Path(root) / f"mb{size}", size) for size in sizes]
+        servers = [Server(args.checkpoint, Path(root) / f"mb{b}-t{t}", b, t) for b, t in variants]
         try:
             runs = []
-            for size, server in zip(sizes, servers, strict=True):
+            for (size, threads), server in zip(variants, servers, strict=True):
                 with PRFusionClient(server.url, server.token, timeout=300) as client:
                     client.wait_ready(timeout=300)
                     info = client.info()
                     enroll = measure_enroll(client, db_frames, metas, args.batch)
                 measure_queries(server.url, server.token, query_frames[:2], 1, 2)  # warm-up
-                runs.append({"micro_batch": size, "batch_enroll": enroll, "queries": []})
+                runs.append(
+                    {"micro_batch": size, "torch_threads": threads, "batch_enroll": enroll, "queries": []}
+                )
             for clients in tqdm(levels, desc="query levels", file=sys.stderr):
                 for result, server in zip(runs, servers, strict=True):
                     total = max(args.queries, 2 * clients)
@@ -246,7 +260,8 @@ def main(args: argparse.Namespace) -> int:
     for result in report["runs"]:
         enroll = result["batch_enroll"]
         print(
-            f"micro-batch {result['micro_batch']}: batch enroll {enroll['frames']} frames in batches of "
+            f"micro-batch {result['micro_batch']}, torch threads {result['torch_threads']}: "
+            f"batch enroll {enroll['frames']} frames in batches of "
             f"{enroll['batch']}: {enroll['frames_per_s']} frames/s"
         )
         print(
