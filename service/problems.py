@@ -166,8 +166,8 @@ def install_problem_handlers(app: FastAPI) -> None:
             status, slug = 422, "descriptor-mismatch"
         elif isinstance(exc, StorageUnavailableError):
             status, slug = 503, "storage-unavailable"
-        else:
-            status, slug = 500, "store-error"
+        else:  # e.g. the store is closed during shutdown, or its schema is too new
+            status, slug = 503, "store-unavailable"
         return problem_response(status, slug, str(exc), request_id=_request_id(request))
 
     @app.exception_handler(Exception)

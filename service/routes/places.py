@@ -25,6 +25,7 @@ from service.routes.schemas import (
 from service.state import ServiceState
 
 router = APIRouter(tags=["places"])
+MAX_PAGE = 1000  # the store's largest page
 
 ENROLL_META_EXAMPLE = '{"place_id": "db-000042", "section": "town7-database", "x": 12.5, "y": -40.25}'
 ImageFile = File(description="PNG or JPEG camera image")
@@ -142,12 +143,13 @@ async def get_place(place_id: str = PlaceId, state: ServiceState = Depends(ready
 )
 async def list_places(
     section: str | None = Query(None, pattern=SECTION_PATTERN),
-    limit: int = Query(100, ge=1, le=1000),
+    limit: int = Query(100, ge=1, le=MAX_PAGE),
     after: str | None = Query(None, max_length=128, description="the `next` of the previous page"),
     state: ServiceState = Depends(ready_service),
 ) -> PlacePage:
-    records = await state.in_store(state.store.list, section=section, limit=limit + 1, after=after)
-    more = len(records) > limit
+    fetch = min(limit + 1, MAX_PAGE)  # one extra row tells whether another page follows
+    records = await state.in_store(state.store.list, section=section, limit=fetch, after=after)
+    more = len(records) > limit or (fetch == limit and len(records) == limit)
     records = records[:limit]
     return PlacePage(
         places=[place_metadata(r) for r in records], next=records[-1].place_id if more and records else None
