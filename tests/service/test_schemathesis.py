@@ -6,6 +6,8 @@ each operation is driven with hypothesis directly from ``APIOperation.as_strateg
 
 from __future__ import annotations
 
+import os
+
 import httpx
 import pytest
 import schemathesis
@@ -16,6 +18,7 @@ from service.app import create_app
 from service.settings import Settings
 from tests.service.conftest import auth
 
+MAX_EXAMPLES = int(os.environ.get("PRFUSION_SCHEMATHESIS_EXAMPLES", "20"))  # raise it for a longer hunt
 CHECKS = [
     checks.not_a_server_error,
     checks.status_code_conformance,
