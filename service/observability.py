@@ -61,11 +61,16 @@ def configure_logging(level: str = "info") -> None:
     logging.getLogger("uvicorn.access").disabled = True
 
 
-def route_template(scope: Scope) -> str:
-    """The matched route's path template (``/v1/places/{place_id}``), so metrics do not explode by id."""
+def route_template(scope: Scope, status: int) -> str:
+    """The matched route's path template (``/v1/places/{place_id}``), so metrics do not explode by id.
+
+    FastAPI's own pages (/openapi.json, /docs) carry no route object; they keep their path, while
+    unknown paths (404s) are pooled as ``unmatched``."""
     route = scope.get("route")
     path = getattr(route, "path", None)
-    return path if isinstance(path, str) else "unmatched"
+    if isinstance(path, str):
+        return path
+    return str(scope.get("path")) if status < 400 else "unmatched"
 
 
 class RequestContextMiddleware:
@@ -99,7 +104,7 @@ class RequestContextMiddleware:
             await self.app(scope, receive, send_with_id)
         finally:
             elapsed = time.perf_counter() - started
-            route = route_template(scope)
+            route = route_template(scope, status)
             self.metrics.observe_request(scope["method"], route, status, elapsed)
             client = scope.get("client")
             access_log.info(

@@ -46,7 +46,7 @@ def test_operation_conforms_to_its_schema(api_schema, live, method, path):
 
     @given(case=operation.as_strategy())
     @settings(
-        max_examples=20,
+        max_examples=MAX_EXAMPLES,
         deadline=None,
         suppress_health_check=list(HealthCheck),
         derandomize=True,
