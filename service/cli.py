@@ -61,6 +61,15 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"prfusion serve: {err}", file=sys.stderr)
         return 2
+    if (
+        settings.keys_file is not None
+        and settings.keys_file.exists()
+        and settings.keys_file.stat().st_mode & 0o077
+    ):
+        print(
+            f"prfusion serve: warning: {settings.keys_file} is readable by other users; chmod 600 it",
+            file=sys.stderr,
+        )
     if not keys and not is_loopback_host(settings.host):
         print(
             f"prfusion serve: refusing to bind {settings.host} without API keys; set PRFUSION_API_KEYS="
