@@ -118,7 +118,10 @@ class ServiceState:
             )
             self.inference.start()
             if self._on_ready is not None:
-                self._on_ready(self)
+                try:
+                    self._on_ready(self)
+                except Exception:  # e.g. the demo map failed to render: serve anyway, say why
+                    log.exception("startup hook failed; serving without it", extra={"event": "hook_failed"})
             places = self.store_pool.submit(store.count).result()
             self.metrics.places.set(places)
         except Exception as err:  # stays not-ready; /readyz says why
