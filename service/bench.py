@@ -100,6 +100,13 @@ class Server:
         self.process = subprocess.Popen(command, env=env, cwd=REPO_ROOT, stderr=subprocess.DEVNULL)
         self.url = f"http://127.0.0.1:{self.port}"
 
+    def cpu_seconds(self) -> float:
+        """User + system CPU time of the server process so far (all its threads)."""
+        import psutil
+
+        times = psutil.Process(self.process.pid).cpu_times()
+        return float(times.user + times.system)
+
     def stop(self) -> None:
         self.process.terminate()
         try:
@@ -223,8 +230,12 @@ def run(args: argparse.Namespace) -> dict:
                 for result, server in zip(runs, servers, strict=True):
                     total = max(args.queries, 2 * clients)
                     frames_before, passes_before = batch_counters(server.url)
+                    cpu_before = server.cpu_seconds()
                     level = measure_queries(server.url, server.token, query_frames, clients, total)
+                    cpu_used = server.cpu_seconds() - cpu_before
                     frames_after, passes_after = batch_counters(server.url)
+                    # CPU time is what a loaded, shared machine cannot distort much: efficiency per query.
+                    level["server_cpu_ms_per_query"] = round(cpu_used * 1000 / max(1, level["queries"]), 1)
                     passes = passes_after - passes_before
                     level["frames_per_forward"] = (
                         round((frames_after - frames_before) / passes, 2) if passes else None
@@ -265,12 +276,14 @@ def main(args: argparse.Namespace) -> int:
             f"{enroll['batch']}: {enroll['frames_per_s']} frames/s"
         )
         print(
-            f"{'clients':>8} {'p50 ms':>9} {'p99 ms':>9} {'queries/s':>10} {'frames/pass':>12} {'errors':>7}"
+            f"{'clients':>8} {'p50 ms':>9} {'p99 ms':>9} {'queries/s':>10} {'frames/pass':>12} "
+            f"{'cpu ms/query':>13} {'errors':>7}"
         )
         for row in result["queries"]:
             print(
                 f"{row['clients']:>8} {row['p50_ms']:>9} {row['p99_ms']:>9} "
-                f"{row['throughput_qps']:>10} {row['frames_per_forward']!s:>12} {row['errors']:>7}"
+                f"{row['throughput_qps']:>10} {row['frames_per_forward']!s:>12} "
+                f"{row['server_cpu_ms_per_query']:>13} {row['errors']:>7}"
             )
         key = next(k for k in result if k.startswith("throughput_ratio"))
         print(f"throughput ratio ({key.removeprefix('throughput_ratio_')}): {result[key]}")

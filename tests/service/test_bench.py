@@ -22,4 +22,5 @@ def test_bench_runs_every_level_without_errors(tiny_checkpoint):
         assert all(q["p99_ms"] >= q["p50_ms"] > 0 for q in result["queries"])
         assert all(1.0 <= q["frames_per_forward"] <= 4 for q in result["queries"])
         assert all(q["server_ms"]["total"] >= q["server_ms"]["descriptor"] > 0 for q in result["queries"])
+        assert all(q["server_cpu_ms_per_query"] > 0 for q in result["queries"])
         assert result["throughput_ratio_2_vs_1"] is not None
