@@ -323,9 +323,10 @@ def test_chunked_body_over_the_limit_is_cut_off(live):
     )
     piece = b"x" * (256 * 1024)
     chunk = f"{len(piece):x}\r\n".encode() + piece + b"\r\n"
-    # 5 MiB sent against the 4 MiB limit, and the body never ends: the 413 cannot come from a full read.
+    # 4.25 MiB sent against the 4 MiB limit, and the body never ends: the 413 cannot come from a full
+    # read. Sending little past the limit keeps unread bytes (a TCP reset on close) out of the way.
     preamble = b'--xyz\r\nContent-Disposition: form-data; name="image"; filename="a.png"\r\n\r\n'
     first = f"{len(preamble):x}\r\n".encode() + preamble + b"\r\n"
-    answer = _raw_request(live.port, head, [first] + [chunk] * 20)
+    answer = _raw_request(live.port, head, [first] + [chunk] * 17)
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
     assert b"payload-too-large" in answer
