@@ -90,13 +90,6 @@ def clean_points(points: np.ndarray, max_range_m: float) -> np.ndarray:
     return points
 
 
-def canonical_order(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
-    """Indices sorting points by (voxel cell, x, y, z, intensity): the same set gives the same order."""
-    cells = np.floor(points[:, :3] / voxel_size_m)
-    keys = (points[:, 3], points[:, 2], points[:, 1], points[:, 0], cells[:, 2], cells[:, 1], cells[:, 0])
-    return np.lexsort(keys)
-
-
 _BITS = 15  # bits per voxel coordinate in a packed key: ±16384 cells (±1.6 km even at 0.1 m voxels)
 _OFFSET = 1 << (_BITS - 1)
 
@@ -116,6 +109,16 @@ def _group(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         packed = (packed << _BITS) | shifted
     _, first, inverse, counts = np.unique(packed, return_index=True, return_inverse=True, return_counts=True)
     return keys[first], inverse.reshape(-1), counts
+
+
+def canonical_order(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Indices sorting points by (voxel cell, x, y, z, intensity): the same set gives the same order.
+
+    The cell is one packed int64 key whose order is the lexicographic order of (cx, cy, cz).
+    """
+    cells = np.floor(points[:, :3] / voxel_size_m).astype(np.int64) + _OFFSET
+    packed = (cells[:, 0] << (2 * _BITS)) | (cells[:, 1] << _BITS) | cells[:, 2]
+    return np.lexsort((points[:, 3], points[:, 2], points[:, 1], points[:, 0], packed))
 
 
 def _segment_mean(values: np.ndarray, index: np.ndarray, n: int, counts: np.ndarray) -> np.ndarray:
