@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=11, help="SynthTown seed of the frames")
     parser.add_argument(
         "--micro-batch",
-        default="8",
+        default="1,8",
         help="server micro-batch sizes to compare, comma separated (1 = no micro-batching), e.g. 1,8",
     )
     parser.add_argument(
