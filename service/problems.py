@@ -105,6 +105,14 @@ _HTTP_SLUGS = {
 }
 
 
+_FORM_HINTS = {
+    ("meta", "string_type"): "send meta as a text field: curl -F 'meta={\"k\": 5}' or -F 'meta=<meta.json', "
+    "not -F meta=@meta.json",
+    ("image", "file"): "send the image as a file part: curl -F image=@frame.png",
+    ("points", "file"): "send the points as a file part: curl -F points=@frame.bin",
+}
+
+
 def _describe_validation(errors: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
     """A one-line detail plus a JSON-safe list (no echoed input: it may be a file or a secret)."""
     parts, cleaned = [], []
@@ -112,7 +120,10 @@ def _describe_validation(errors: list[dict[str, Any]]) -> tuple[str, list[dict[s
         loc = [str(p) for p in err.get("loc", ()) if p not in ("body", "query", "path", "header")]
         where = ".".join(loc) or "request"
         msg = str(err.get("msg", "invalid"))
-        parts.append(f"{where}: {msg}")
+        hint = _FORM_HINTS.get(
+            (loc[-1] if loc else "", "file" if "UploadFile" in msg else str(err.get("type")))
+        )
+        parts.append(f"{where}: {msg}" + (f" ({hint})" if hint else ""))
         cleaned.append(
             {"loc": [str(p) for p in err.get("loc", ())], "msg": msg, "type": str(err.get("type"))}
         )

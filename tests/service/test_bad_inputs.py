@@ -330,3 +330,14 @@ def test_chunked_body_over_the_limit_is_cut_off(live):
     answer = _raw_request(live.port, head, [first] + [chunk] * 17)
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
     assert b"payload-too-large" in answer
+
+
+def test_form_parts_of_the_wrong_kind_get_a_curl_hint(http):
+    files = {
+        "image": ("a.png", GOOD_IMAGE),
+        "points": ("a.bin", GOOD_POINTS),
+        "meta": ("m.json", b'{"k": 2}'),
+    }
+    _assert_problem(http.post("/v1/query", headers=auth("reader"), files=files), 422, "meta=<meta.json")
+    files = {"image": (None, b"abc"), "points": ("a.bin", GOOD_POINTS)}
+    _assert_problem(http.post("/v1/query", headers=auth("reader"), files=files), 422, "image=@frame.png")
