@@ -7,13 +7,14 @@ the limit the stream is cut and the answer is 413, whatever the route was doing 
 
 from __future__ import annotations
 
+from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.problems import problem_response
 
 
 class BodyTooLarge(Exception):
-    pass
+    """Raised into the app's body reader to stop it once the limit is passed."""
 
 
 class BodySizeLimitMiddleware:
@@ -21,7 +22,7 @@ class BodySizeLimitMiddleware:
         self.app = app
         self.max_body_bytes = max_body_bytes
 
-    def _too_large(self, scope: Scope):
+    def _too_large(self, scope: Scope) -> JSONResponse:
         state = scope.get("state", {})
         return problem_response(
             413,

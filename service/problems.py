@@ -56,10 +56,6 @@ class Problem(Exception):
         self.extra = extra or {}
 
 
-def unprocessable(slug: str, detail: str) -> Problem:
-    return Problem(422, slug, detail)
-
-
 def problem_response(
     status: int,
     slug: str,
