@@ -1,70 +1,18 @@
-"""A real uvicorn server on a free loopback port, with the real Embedder (tiny untrained checkpoint)
-and the real PlaceStore in a temporary data directory."""
+"""Fixtures: a real uvicorn server on a free loopback port, with the real Embedder (tiny untrained
+checkpoint) and the real PlaceStore in a temporary data directory."""
 
 from __future__ import annotations
 
-import socket
-import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import httpx
-import numpy as np
 import pytest
-import uvicorn
+from service_testdata import TINY_MODEL, TOKENS, LiveServer, make_settings
 
 from model.checkpoint import init_checkpoint
 from service.app import create_app
 from service.client import PRFusionClient
-from service.settings import Settings
-
-TOKENS = {
-    "reader": "reader-token-0123456789",
-    "operator": "operator-token-0123456789",
-    "admin": "admin-token-0123",
-}
-TINY_MODEL = {
-    "channels": 32,
-    "preprocess": {"image_width": 64, "image_height": 48, "max_points": 2048, "max_tokens_3d": 64},
-    "image_backbone": {"widths": [8, 16, 32]},
-    "point_backbone": {"point_width": 16, "voxel_width": 32, "knn": 4, "message_layers": 1},
-    "attention": {"heads": 2, "steps": 1},
-    "gfm_tokens_2d": 8,
-    "gfm_tokens_3d": 8,
-    "diffusion": {"k": 8, "steps": 1, "key_dim": 16},
-}
-
-
-class LiveServer:
-    """uvicorn serving ``app`` on a socket bound here (port chosen by the OS), in a thread."""
-
-    def __init__(self, app) -> None:
-        self.app = app
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind(("127.0.0.1", 0))
-        self.port = self.sock.getsockname()[1]
-        self.url = f"http://127.0.0.1:{self.port}"
-        config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on")
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-
-    def start(self, wait_ready: bool = True) -> LiveServer:
-        self.thread.start()
-        deadline = time.monotonic() + 60
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.02)
-        if wait_ready:
-            PRFusionClient(self.url).wait_ready(timeout=60)
-        return self
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=30)
 
 
 @pytest.fixture(scope="session")
@@ -72,18 +20,6 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("ckpt") / "tiny-prfusion++.pt"
     init_checkpoint(path, "prfusion++", overrides=TINY_MODEL, seed=0)
     return path
-
-
-def make_settings(data_dir: Path, checkpoint: Path, **overrides) -> Settings:
-    keys = ",".join(f"{role}:{token}" for role, token in TOKENS.items())
-    values = {
-        "data_dir": data_dir,
-        "checkpoint": checkpoint,
-        "api_keys": keys,
-        "micro_batch_wait_ms": 2.0,
-        **overrides,
-    }
-    return Settings(**values)
 
 
 @pytest.fixture(scope="module")
@@ -111,29 +47,3 @@ def reader(live) -> Iterator[PRFusionClient]:
 def http(live) -> Iterator[httpx.Client]:
     with httpx.Client(base_url=live.url, timeout=30) as client:
         yield client
-
-
-def auth(role: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {TOKENS[role]}"}
-
-
-def synthetic_frame(
-    seed: int, n_points: int = 3000, size: tuple[int, int] = (320, 240)
-) -> tuple[bytes, bytes]:
-    """A PNG (blocks of colour, distinct per seed) and a .bin cloud (float32 N×4) around the rig."""
-    rng = np.random.default_rng(seed)
-    width, height = size
-    image = np.zeros((height, width, 3), np.uint8)
-    for _ in range(12):
-        x0, y0 = rng.integers(0, width - 20), rng.integers(0, height - 20)
-        image[y0 : y0 + rng.integers(10, 80), x0 : x0 + rng.integers(10, 80)] = rng.integers(0, 255, 3)
-    ok, png = cv2.imencode(".png", image[..., ::-1])
-    assert ok
-    xyz = rng.normal(size=(n_points, 3)) * np.array([15.0, 15.0, 2.0])
-    xyz[:, 0] = np.abs(xyz[:, 0]) + 2.0  # mostly in front of the camera
-    intensity = rng.uniform(0, 1, size=(n_points, 1))
-    return png.tobytes(), np.concatenate([xyz, intensity], axis=1).astype(np.float32).tobytes()
-
-
-def place_count(live: LiveServer) -> int:
-    return httpx.get(f"{live.url}/readyz").json()["places"]

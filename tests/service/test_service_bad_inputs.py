@@ -11,8 +11,7 @@ import time
 import cv2
 import numpy as np
 import pytest
-
-from tests.service.conftest import auth, place_count, synthetic_frame
+from service_testdata import auth, place_count, synthetic_frame
 
 GOOD_IMAGE, GOOD_POINTS = synthetic_frame(900)
 GOOD_META = {"place_id": "bad-1", "section": "bad", "x": 0.0, "y": 0.0}

@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 import pytest
+from service_testdata import auth, place_count, synthetic_frame
 
 from service.client import APIError, frame_payload
 from synth.rig import SYNTHTOWN_CALIBRATION
-from tests.service.conftest import auth, place_count, synthetic_frame
 
 
 def test_health_and_ready(http):
@@ -265,8 +265,9 @@ def test_unknown_meta_keys_are_ignored_and_sections_may_have_spaces(operator, re
 def test_async_client_runs_concurrent_queries(operator, live):
     import asyncio
 
+    from service_testdata import TOKENS
+
     from service.client import AsyncPRFusionClient
-    from tests.service.conftest import TOKENS
 
     frames = [synthetic_frame(850 + i) for i in range(4)]
     operator.enroll_batch(

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import pytest
+from service_testdata import TINY_MODEL, TOKENS, LiveServer, make_settings, synthetic_frame
 
 from model.checkpoint import init_checkpoint
 from service.app import create_app
 from service.client import APIError, PRFusionClient
-from tests.service.conftest import TINY_MODEL, TOKENS, LiveServer, make_settings, synthetic_frame
 
 
 @pytest.fixture(scope="module")

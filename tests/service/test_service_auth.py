@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import pytest
-
-from tests.service.conftest import TOKENS, auth
+from service_testdata import TOKENS, auth
 
 # (method, path, minimum role)
 PROTECTED = [

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import shlex
 
+from service_testdata import LiveServer, make_settings
+
 from service.app import create_app
 from service.demo import DEMO_SECTION, curl_query, enroll_demo_section
-from tests.service.conftest import LiveServer, make_settings
 
 
 def test_demo_section_is_enrolled_once_and_the_example_query_finds_it(tmp_path, tiny_checkpoint):
@@ -18,8 +19,9 @@ def test_demo_section_is_enrolled_once_and_the_example_query_finds_it(tmp_path, 
 
     server = LiveServer(create_app(make_settings(tmp_path, tiny_checkpoint), on_ready=on_ready)).start()
     try:
+        from service_testdata import TOKENS
+
         from service.client import PRFusionClient
-        from tests.service.conftest import TOKENS
 
         with PRFusionClient(server.url, TOKENS["reader"]) as client:
             assert calls == [4, 0]

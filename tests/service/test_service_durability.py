@@ -9,8 +9,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+from service_testdata import synthetic_frame
+
 from service.client import PRFusionClient
-from tests.service.conftest import synthetic_frame
 
 REPO = Path(__file__).resolve().parents[2]
 
