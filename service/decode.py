@@ -242,9 +242,45 @@ def _header_count(data: bytes, fmt: str) -> int:
         raise _bad("invalid-points", f"points: the {fmt} header gives no point count")
     if not {"x", "y", "z"} <= set(fields):
         raise _bad("invalid-points", f"points: the {fmt} file has no x, y, z fields (fields: {fields})")
-    if fmt == ".ply":
-        _check_ply_payload(data, count)
     return count
+
+
+def _check_pcd_payload(data: bytes, count: int) -> None:
+    """Open3D returns uninitialised memory as points for a short PCD, so check the payload is all there."""
+    start = data.find(b"\nDATA ")
+    if start < 0:
+        raise _bad("invalid-points", "points: the .pcd header has no DATA line")
+    line_end = data.find(b"\n", start + 1)
+    mode = data[start + 6 : line_end if line_end >= 0 else len(data)].strip().decode("latin-1")
+    body = b"" if line_end < 0 else data[line_end + 1 :]
+    header = data[:start].decode("latin-1").splitlines()
+    sizes = counts = None
+    for line in header:
+        key, _, rest = line.strip().partition(" ")
+        if key == "SIZE":
+            sizes = rest.split()
+        elif key == "COUNT":
+            counts = rest.split()
+    if mode == "ascii":
+        rows = sum(1 for row in body.split(b"\n") if row.strip())
+        if rows < count:
+            raise _bad(
+                "invalid-points", f"points: the .pcd file declares {count} points but holds {rows} rows"
+            )
+    elif mode == "binary":
+        try:
+            record = sum(
+                int(size) * int(n)
+                for size, n in zip(sizes or [], counts or ["1"] * len(sizes or []), strict=True)
+            )
+        except ValueError as err:
+            raise _bad("invalid-points", f"points: malformed .pcd SIZE/COUNT lines ({err})") from err
+        if record <= 0 or len(body) < count * record:
+            raise _bad(
+                "invalid-points",
+                f"points: the .pcd file declares {count} points ({count * record} bytes) "
+                f"but holds {len(body)}",
+            )
 
 
 _PLY_TYPE_BYTES = {
@@ -291,7 +327,11 @@ def _check_ply_payload(data: bytes, count: int) -> None:
 
 def _decode_open3d(data: bytes, fmt: str, limits: Limits) -> np.ndarray:
     count = _header_count(data, fmt)
-    _check_count(count, limits)
+    _check_count(count, limits)  # before the payload checks: a 10^9-point claim is "too many", not "short"
+    if fmt == ".ply":
+        _check_ply_payload(data, count)
+    else:
+        _check_pcd_payload(data, count)
     import open3d as o3d  # heavy: only when a PCD/PLY upload arrives
 
     with tempfile.NamedTemporaryFile(suffix=fmt) as handle:
