@@ -1,0 +1,29 @@
+"""Load: 16 asyncio clients mixing queries and batch enrollments against a real `prfusion serve`."""
+
+from __future__ import annotations
+
+import pytest
+
+from service.soak import ServerProcess, run_load
+
+SECONDS = 20
+
+
+@pytest.fixture
+def server(tmp_path, tiny_checkpoint):
+    process = ServerProcess(tmp_path / "var", tiny_checkpoint, tmp_path / "serve.log").start()
+    process.wait_ready()
+    yield process
+    process.stop()
+
+
+def test_16_clients_no_5xx_no_lost_write_bounded_rss(server):
+    report = run_load(server, SECONDS, clients=16, enroll_share=0.25)
+    assert report.server_errors == 0, report.by_status
+    assert report.transport_errors == 0
+    assert set(report.by_status) <= {"200", "201"}, report.by_status
+    assert {"query", "enroll"} <= set(report.latency_ms)
+    assert report.places_acked > 0 and report.places_lost == 0
+    assert len(report.rss_mb) >= 30 and server.alive()
+    # generous: a leak of a frame per request (~0.3 MB) over this run would pass 1.5x
+    assert report.rss_growth < 1.5, report.rss_mb
