@@ -94,7 +94,10 @@ class _ReaderPool:
 
 def _lock_data_dir(data_dir: Path) -> int:
     """Hold an exclusive lock on the data directory: two processes would keep diverging indexes."""
-    fd = os.open(data_dir / LOCK_FILENAME, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fd = os.open(data_dir / LOCK_FILENAME, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise StorageUnavailableError(f"cannot open the lock file in {data_dir}: {exc}") from exc
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:
