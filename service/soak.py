@@ -213,7 +213,7 @@ def _enroller(server: ServerProcess, ledger: Ledger, name: str, seeds, batch: in
                 frames[-1] = poisoned_frame(frame_seeds[-1])
             metas = [
                 {"place_id": pid, "section": SECTION, "x": float(s), "y": 0.0}
-                for pid, s in zip(ids, frame_seeds)
+                for pid, s in zip(ids, frame_seeds, strict=True)
             ]
             with ledger.lock:
                 ledger.in_flight.append(ids)
@@ -224,7 +224,7 @@ def _enroller(server: ServerProcess, ledger: Ledger, name: str, seeds, batch: in
             with ledger.lock:
                 ledger.in_flight.remove(ids)
                 if response.status_code in (200, 201):
-                    ledger.acked.update(zip(ids, frame_seeds))
+                    ledger.acked.update(zip(ids, frame_seeds, strict=True))
                 elif 400 <= response.status_code < 500:
                     ledger.refused.update(ids)
                 else:
@@ -505,8 +505,9 @@ def main(args: argparse.Namespace) -> int:
         f"soak {args.minutes:g} min: load {load['requests']} requests, {load['server_errors']} 5xx, "
         f"{load['transport_errors']} transport errors, {load['places_lost']}/{load['places_acked']} acked "
         f"places lost, RSS x{load['rss_growth']:.2f}; crash {crash['kills']} kills, "
-        f"{crash['places_found']}/{crash['places_acked']} acknowledged found, {crash['refused_found']} refused "
-        f"present, ready <= {crash['ready_s_max']:.1f} s -> {'OK' if ok else 'FAILED'}; wrote {args.out}"
+        f"{crash['places_found']}/{crash['places_acked']} acknowledged found, "
+        f"{crash['refused_found']} refused present, ready <= {crash['ready_s_max']:.1f} s "
+        f"-> {'OK' if ok else 'FAILED'}; wrote {args.out}"
     )
     return 0 if ok else 1
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from dataclasses import asdict
+
 from service.soak import crash_cycles
 
 KILLS = 20
@@ -9,6 +12,8 @@ KILLS = 20
 
 def test_acknowledged_batches_survive_20_kill_9(tmp_path, tiny_checkpoint):
     report = crash_cycles(tmp_path / "var", tiny_checkpoint, KILLS, clients=3, batch=4, run_s=(0.3, 1.2))
+    summary = {k: v for k, v in asdict(report).items() if k != "ready_s"}
+    print("\nCRASH", json.dumps(summary))  # the figures of docs/RELIABILITY.md (pytest -s)
     assert report.problems == []
     assert report.kills == KILLS
     # the run must have exercised what it guards: acknowledged writes, refused batches, kills mid-request

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.soak import ServerProcess, soak_frame
+from service.soak import SOAK_TOKEN, ServerProcess, soak_frame
 
 PNG, GOOD_POINTS = soak_frame(1)
 RSS_HEADROOM_MB = 400  # over the RSS after start-up; a decoded 100000² image alone would be 28 GiB
@@ -23,7 +23,8 @@ RSS_HEADROOM_MB = 400  # over the RSS after start-up; a decoded 100000² image a
 @pytest.fixture(scope="module")
 def server(tmp_path_factory, tiny_checkpoint):
     tmp = tmp_path_factory.mktemp("hostile")
-    process = ServerProcess(tmp / "var", tiny_checkpoint, tmp / "serve.log").start()
+    env = {"PRFUSION_LOG_LEVEL": "debug"}  # the most verbose logs, to check no token reaches them
+    process = ServerProcess(tmp / "var", tiny_checkpoint, tmp / "serve.log", env).start()
     process.wait_ready()
     process.baseline_mb = process.rss_bytes() / 2**20
     yield process
@@ -134,3 +135,18 @@ def test_random_bytes_over_http_are_4xx(server, client, image, points, name):
     response = _post_frame(client, "/v1/query", image, name, points, '{"k": 1}')
     assert 400 <= response.status_code < 500, response.text[:300]
     assert server.alive()
+
+
+WRONG_TOKEN = "wrong-token-that-must-not-be-logged-42"
+
+
+def test_tokens_never_reach_the_logs(server, client):
+    assert client.get("/v1/info").status_code == 200
+    assert (
+        httpx.get(f"{server.url}/v1/info", headers={"Authorization": f"Bearer {WRONG_TOKEN}"}).status_code
+        == 401
+    )
+    assert client.get("/v1/places/nope").status_code == 404
+    log = server.log_path.read_text()
+    assert '"event": "request"' in log  # debug access log lines were written
+    assert SOAK_TOKEN not in log and WRONG_TOKEN not in log

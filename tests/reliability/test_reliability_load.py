@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from dataclasses import asdict
+
 import pytest
 
 from service.soak import ServerProcess, run_load
@@ -19,6 +22,8 @@ def server(tmp_path, tiny_checkpoint):
 
 def test_16_clients_no_5xx_no_lost_write_bounded_rss(server):
     report = run_load(server, SECONDS, clients=16, enroll_share=0.25)
+    summary = {k: v for k, v in asdict(report).items() if k != "rss_mb"} | {"rss_growth": report.rss_growth}
+    print("\nLOAD", json.dumps(summary))  # the figures of docs/RELIABILITY.md (pytest -s)
     assert report.server_errors == 0, report.by_status
     assert report.transport_errors == 0
     assert set(report.by_status) <= {"200", "201"}, report.by_status
