@@ -284,12 +284,18 @@ def crash_cycles(
     seed: int = 0,
     env: dict | None = None,
     progress: bool = False,
+    ledger: Ledger | None = None,
+    id_prefix: str = "",
 ) -> CrashReport:
-    """``kills`` cycles of start -> verify -> concurrent batch enrollment -> SIGKILL, then a final verify."""
+    """``kills`` cycles of start -> verify -> concurrent batch enrollment -> SIGKILL, then a final verify.
+
+    Pass the ``ledger`` of earlier calls on the same data directory (and a new ``id_prefix``) to keep
+    checking their places too.
+    """
     data_dir = Path(data_dir)
     data_dir.mkdir(parents=True, exist_ok=True)
     rng = random.Random(seed)
-    ledger, report = Ledger(), CrashReport()
+    ledger, report = ledger or Ledger(), CrashReport()
     seeds = iter(range(seed * 10_000_000, 2**62))
     seed_lock = threading.Lock()
 
@@ -300,38 +306,42 @@ def crash_cycles(
             yield value
 
     server = ServerProcess(data_dir, checkpoint, data_dir.parent / f"{data_dir.name}-serve.log", env)
-    for cycle in tqdm(range(kills + 1), desc="kill -9 cycles", disable=not progress):
-        server.start()
-        try:
-            ready = server.wait_ready(ready_timeout)
-        except (RuntimeError, TimeoutError) as err:
+    try:
+        for cycle in tqdm(range(kills + 1), desc="kill -9 cycles", disable=not progress):
+            server.start()
+            try:
+                ready = server.wait_ready(ready_timeout)
+            except (RuntimeError, TimeoutError) as err:
+                server.kill()
+                report.problems.append(f"restart {cycle}: {err}")
+                return report
+            report.ready_s.append(round(ready, 3))
+            verify(server, ledger, report, sample, rng)
+            report.in_flight_batches += len(ledger.in_flight)
+            ledger.in_flight.clear()
+            if cycle == kills or report.problems:
+                server.stop()
+                break
+            stop = threading.Event()
+            threads = [
+                threading.Thread(
+                    target=_enroller,
+                    args=(server, ledger, f"{id_prefix}k{cycle}c{c}", next_seed(), batch, stop),
+                    daemon=True,
+                )
+                for c in range(clients)
+            ]
+            for thread in threads:
+                thread.start()
+            time.sleep(rng.uniform(*run_s))
             server.kill()
-            report.problems.append(f"restart {cycle}: {err}")
-            return report
-        report.ready_s.append(round(ready, 3))
-        verify(server, ledger, report, sample, rng)
-        report.in_flight_batches += len(ledger.in_flight)
-        ledger.in_flight.clear()
-        if cycle == kills or report.problems:
-            server.stop()
-            break
-        stop = threading.Event()
-        threads = [
-            threading.Thread(
-                target=_enroller,
-                args=(server, ledger, f"k{cycle}c{c}", next_seed(), batch, stop),
-                daemon=True,
-            )
-            for c in range(clients)
-        ]
-        for thread in threads:
-            thread.start()
-        time.sleep(rng.uniform(*run_s))
+            stop.set()
+            for thread in threads:
+                thread.join(timeout=30)
+            report.kills += 1
+    except BaseException:  # an error or Ctrl-C: never leave a server behind
         server.kill()
-        stop.set()
-        for thread in threads:
-            thread.join(timeout=30)
-        report.kills += 1
+        raise
     report.places_acked = len(ledger.acked)
     report.places_refused = len(ledger.refused)
     report.batches_acked = len(ledger.acked) // batch
@@ -467,19 +477,21 @@ def soak(args: argparse.Namespace, data_dir: Path) -> dict:
         load = run_load(server, max(budget / 2 - ready, 5.0), clients=args.clients)
     finally:
         server.stop()
-    report = CrashReport()
-    kills = 0
+    report, ledger = CrashReport(), Ledger()
+    part_no = 0
     while time.monotonic() - started < budget and report.ok:
-        part = crash_cycles(data_dir, args.checkpoint, 5, seed=args.seed + kills + 1, progress=False)
-        kills += part.kills
-        for name in ("kills", "places_acked", "places_found", "places_refused", "refused_found"):
+        part_no += 1
+        part = crash_cycles(
+            data_dir, args.checkpoint, 5, seed=args.seed + part_no, ledger=ledger, id_prefix=f"r{part_no}"
+        )
+        for name in ("kills", "in_flight_batches", "in_flight_partial", "self_queries", "self_query_misses"):
             setattr(report, name, getattr(report, name) + getattr(part, name))
-        for name in ("in_flight_batches", "in_flight_partial", "self_queries", "self_query_misses"):
-            setattr(report, name, getattr(report, name) + getattr(part, name))
+        for name in ("places_acked", "places_found", "places_refused", "refused_found", "batches_acked"):
+            setattr(report, name, getattr(part, name))  # the ledger is cumulative
         report.ready_s += part.ready_s
         report.problems += part.problems
         print(
-            f"  {kills} kills so far, {report.places_found}/{report.places_acked} acknowledged found",
+            f"  {report.kills} kills so far, {report.places_found}/{report.places_acked} acknowledged found",
             flush=True,
         )
     report.ready_s_max = max(report.ready_s, default=0.0)
@@ -493,7 +505,8 @@ def soak(args: argparse.Namespace, data_dir: Path) -> dict:
 
 
 def main(args: argparse.Namespace) -> int:
-    import torch  # noqa: F401  (only to fail early when the environment is broken)
+    # SIGTERM unwinds like Ctrl-C, so the finally/except blocks stop the child server
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
 
     with tempfile.TemporaryDirectory(prefix="prfusion-soak-") as scratch:
         data_dir = args.data_dir or Path(scratch) / "var"
