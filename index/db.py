@@ -58,10 +58,20 @@ PLACE_COLUMNS = (
 )
 
 
-def connect(path: Path, *, read_only: bool = False) -> sqlite3.Connection:
-    """A connection with the store's pragmas. ``check_same_thread=False``: the store guards use itself."""
+def connect(path: Path, *, read_only: bool = False, read_only_fs: bool = False) -> sqlite3.Connection:
+    """A connection with the store's pragmas. ``check_same_thread=False``: the store guards use itself.
+
+    ``read_only_fs``: the file system is read-only, so SQLite may not create ``-wal``/``-shm`` files:
+    ``mode=ro`` reads a WAL left by a crash (SQLite >= 3.22), ``immutable=1`` a cleanly closed database.
+    """
+    target: str | Path = path
+    if read_only_fs:
+        wal_left = Path(f"{path}-wal").exists() and Path(f"{path}-shm").exists()
+        target = Path(path).resolve().as_uri() + ("?mode=ro" if wal_left else "?immutable=1")
     try:
-        conn = sqlite3.connect(path, timeout=10.0, isolation_level=None, check_same_thread=False)
+        conn = sqlite3.connect(
+            target, timeout=10.0, isolation_level=None, check_same_thread=False, uri=read_only_fs
+        )
         conn.execute("PRAGMA busy_timeout = 10000")
         if read_only:
             conn.execute("PRAGMA query_only = 1")

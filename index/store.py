@@ -66,8 +66,9 @@ COMPACT_RATIO = 0.3
 class _ReaderPool:
     """Read-only connections handed to one thread at a time; grows to the peak number of readers."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, read_only_fs: bool = False) -> None:
         self._path = path
+        self._read_only_fs = read_only_fs
         self._idle: queue.SimpleQueue[sqlite3.Connection] = queue.SimpleQueue()
         self._all: list[sqlite3.Connection] = []
         self._lock = threading.Lock()
@@ -77,7 +78,7 @@ class _ReaderPool:
         try:
             conn = self._idle.get_nowait()
         except queue.Empty:
-            conn = db.connect(self._path, read_only=True)
+            conn = db.connect(self._path, read_only=True, read_only_fs=self._read_only_fs)
             with self._lock:
                 self._all.append(conn)
         try:
@@ -90,6 +91,18 @@ class _ReaderPool:
             for conn in self._all:
                 conn.close()
             self._all.clear()
+
+
+def _lock_shared_read_only(data_dir: Path) -> int:
+    """A shared lock on a read-only data directory: no writer can hold it, readers may share it."""
+    path = data_dir / LOCK_FILENAME
+    fd = os.open(path if path.exists() else data_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError as exc:
+        os.close(fd)
+        raise StorageUnavailableError(f"the place store in {data_dir} is locked by a writer") from exc
+    return fd
 
 
 def _lock_data_dir(data_dir: Path) -> int:
@@ -148,18 +161,28 @@ class PlaceStore:
             raise StorageUnavailableError(f"cannot create the data directory {self.data_dir}: {exc}") from exc
         self._db_path = self.data_dir / db.DB_FILENAME
         self._snapshot_path = self.data_dir / SNAPSHOT_FILENAME
-        self._lock_fd = _lock_data_dir(self.data_dir)
+        # A read-only data directory (read-only mount, or permissions) opens the store read-only:
+        # searches and reads are served, every write is a StorageUnavailableError (503).
+        self.read_only = not os.access(self.data_dir, os.W_OK) and self._db_path.exists()
+        self._lock_fd = (
+            _lock_shared_read_only(self.data_dir) if self.read_only else _lock_data_dir(self.data_dir)
+        )
         self._closed = False
         self._write_lock = threading.Lock()
         self._index_lock = ReadWriteLock()
         self._writer: sqlite3.Connection | None = None
         self._readers: _ReaderPool | None = None
         try:
-            self._writer = db.connect(self._db_path)
-            self._last_seq = self._init_meta()
-            self._readers = _ReaderPool(self._db_path)
+            self._readers = _ReaderPool(self._db_path, read_only_fs=self.read_only)
+            if self.read_only:
+                with self._read_conn() as conn:
+                    self._last_seq = self._check_meta(db.read_meta(conn))
+                logger.warning("%s is read-only: serving reads, refusing writes", self.data_dir)
+            else:
+                self._writer = db.connect(self._db_path)
+                self._last_seq = self._init_meta()
+                remove_stale_temps(self._snapshot_path)
             self._snapshot_seq = 0
-            remove_stale_temps(self._snapshot_path)
             self._index = self._load_index()
         except BaseException:
             self._release()
@@ -191,6 +214,12 @@ class PlaceStore:
         except sqlite3.Error as exc:
             self._rollback()
             raise db.storage_error(exc, f"cannot initialise the place database {self._db_path}") from exc
+        return self._check_meta(meta)
+
+    def _check_meta(self, meta: dict[str, str]) -> int:
+        """The store's last seq; refuses a store of another schema, dim or checkpoint."""
+        if not meta:
+            raise StorageUnavailableError(f"{self._db_path} holds no place store (empty meta table)")
         if int(meta.get("schema_version", -1)) != db.SCHEMA_VERSION:
             raise StoreError(
                 f"{self._db_path} has schema version {meta.get('schema_version')}, this code needs "
@@ -341,6 +370,11 @@ class PlaceStore:
 
     # ---- connections -----------------------------------------------------------------------------
     def _conn(self) -> sqlite3.Connection:
+        if self.read_only and not self._closed:
+            raise StorageUnavailableError(
+                f"the data directory {self.data_dir} is read-only: queries and reads are served, writes are "
+                "refused; make it writable and restart the service"
+            )
         if self._closed or self._writer is None:
             raise StoreError("the place store is closed")
         return self._writer
@@ -711,6 +745,7 @@ class PlaceStore:
         """Rebuild the index from SQLite (drops tombstones, re-picks the type), then snapshot it."""
         started = time.perf_counter()
         with self._write_lock:
+            self._conn()  # refuses on a closed or read-only store before the work
             new = self._build_from_db(self._count_rows())
             with self._index_lock.write():
                 self._index = new
