@@ -9,7 +9,6 @@ from __future__ import annotations
 import errno
 import os
 import subprocess
-import time
 from pathlib import Path
 
 import httpx
@@ -98,21 +97,7 @@ def test_disk_full_enrollment_is_503_problem_nothing_half_written(tiny_tmpfs, ti
         server.stop()
 
 
-def _settled_readyz(server: ServerProcess, timeout: float = 60.0) -> httpx.Response:
-    """/readyz once loading has finished or failed (its detail says "failed" then)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        try:
-            answer = httpx.get(f"{server.url}/readyz", timeout=5)
-            if answer.status_code == 200 or "failed" in answer.json().get("detail", ""):
-                return answer
-        except httpx.TransportError:
-            pass
-        assert time.monotonic() < deadline, "the server neither loaded nor failed"
-        time.sleep(0.1)
-
-
-def test_read_only_data_dir_is_unready_with_a_clear_reason_and_unchanged(tmp_path, tiny_checkpoint):
+def test_read_only_data_dir_serves_queries_and_refuses_writes(tmp_path, tiny_checkpoint):
     if os.geteuid() != 0:
         pytest.skip("a read-only bind mount needs root (root ignores chmod)")
     data_dir, read_only = tmp_path / "var", tmp_path / "ro"
@@ -120,28 +105,59 @@ def test_read_only_data_dir_is_unready_with_a_clear_reason_and_unchanged(tmp_pat
     try:
         server.wait_ready()
         with httpx.Client(base_url=server.url, headers=server.headers, timeout=60) as client:
-            assert _enroll(client, ["kept"], 300).status_code == 201
+            assert _enroll(client, ["kept-0", "kept-1"], 300).status_code == 201
     finally:
-        server.stop()
-    before = {p.name: p.stat().st_size for p in data_dir.iterdir()}
+        server.kill()  # kill -9: the WAL is left behind, so the read-only open must read it
+    before = {p.name: p.read_bytes() for p in data_dir.iterdir()}
     read_only.mkdir()
     _mount("--bind", str(data_dir), str(read_only))
     try:
         _mount("-o", "remount,bind,ro", str(read_only))
         ro_server = ServerProcess(read_only, tiny_checkpoint, tmp_path / "ro.log").start()
         try:
-            answer = _settled_readyz(ro_server)
-            assert answer.status_code == 503 and "Read-only file system" in answer.json()["detail"]
-            enroll = httpx.post(
-                f"{ro_server.url}/v1/places/batch",
-                headers=ro_server.headers,
-                files=multipart([soak_frame(301)], [{"place_id": "new", "section": "s", "x": 0, "y": 0}]),
-                timeout=30,
-            )
-            assert enroll.status_code == 503
-            assert enroll.headers["content-type"] == "application/problem+json"
+            ro_server.wait_ready()
+            with httpx.Client(base_url=ro_server.url, headers=ro_server.headers, timeout=60) as client:
+                assert stored_place_ids(client) == {"kept-0", "kept-1"}
+                assert _top1(client, 301)["place_id"] == "kept-1"
+                refused = _enroll(client, ["new"], 400)
+                assert refused.status_code == 503
+                assert refused.headers["content-type"] == "application/problem+json"
+                assert "read-only" in refused.json()["detail"]
+                assert client.delete("/v1/places/kept-0").status_code == 503
+                assert stored_place_ids(client) == {"kept-0", "kept-1"}
         finally:
             ro_server.kill()
     finally:
         _umount(read_only)
-    assert {p.name: p.stat().st_size for p in data_dir.iterdir()} == before
+    assert {p.name: p.read_bytes() for p in data_dir.iterdir()} == before
+
+
+def test_read_only_store_after_a_clean_close_reads_and_refuses_writes(tmp_path):
+    """No WAL left (clean close): opened immutable; searches work, writes are refused."""
+    if os.geteuid() != 0:
+        pytest.skip("a read-only bind mount needs root (root ignores chmod)")
+    import numpy as np
+
+    from index.store import PlaceStore
+    from index.types import PlaceRecord, StorageUnavailableError
+
+    vectors = np.random.default_rng(0).standard_normal((5, 8)).astype(np.float32)
+    records = [PlaceRecord(f"p{i}", "s", 0.0, 0.0, vectors[i], f"sha{i}") for i in range(5)]
+    data_dir, read_only = tmp_path / "var", tmp_path / "ro"
+    with PlaceStore(data_dir, 8, "c" * 64) as store:
+        store.add(records)
+    assert not (data_dir / "places.sqlite3-wal").exists()
+    read_only.mkdir()
+    _mount("--bind", str(data_dir), str(read_only))
+    try:
+        _mount("-o", "remount,bind,ro", str(read_only))
+        with PlaceStore(read_only, 8, "c" * 64) as store:
+            assert store.read_only and store.count() == 5
+            assert store.search(vectors[3:4], 1)[0][0].place_id == "p3"
+            assert store.get("p2").frame_sha256 == "sha2"
+            with pytest.raises(StorageUnavailableError, match="read-only"):
+                store.add([PlaceRecord("new", "s", 0.0, 0.0, vectors[0], "new")])
+            with pytest.raises(StorageUnavailableError, match="read-only"):
+                store.delete("p1")
+    finally:
+        _umount(read_only)
