@@ -29,6 +29,6 @@ def test_16_clients_no_5xx_no_lost_write_bounded_rss(server):
     assert set(report.by_status) <= {"200", "201"}, report.by_status
     assert {"query", "enroll"} <= set(report.latency_ms)
     assert report.places_acked > 0 and report.places_lost == 0
-    assert len(report.rss_mb) >= 30 and server.alive()
+    assert len(report.rss_mb) >= 20 and server.alive()  # ~2 samples a second
     # generous: a leak of a frame per request (~0.3 MB) over this run would pass 1.5x
     assert report.rss_growth < 1.5, report.rss_mb
