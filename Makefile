@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test lint format synth-demo bench clean
+.PHONY: install serve test lint format soak clean
 
 install: $(STAMP)
 
@@ -34,3 +34,6 @@ format: install
 
 clean:
 	rm -rf $(VENV) var .pytest_cache .ruff_cache
+
+soak: install
+	$(BIN)/prfusion soak --minutes $(or $(MINUTES),10)
