@@ -23,7 +23,7 @@ def test_triplet_loss_zero_when_margin_met_and_gradient_finite():
     desc = torch.tensor([[0.0, 0.0], [0.0, 0.0], [5.0, 0.0]], requires_grad=True)
     pos = torch.tensor([[0.0, 0.0], [1.0, 0.0], [200.0, 0.0]])
     stats = batch_hard_triplet_loss(desc, pos)
-    assert float(stats.loss) == 0.0
+    assert float(stats.loss.detach()) == 0.0
     stats.loss.backward()
     assert torch.all(torch.isfinite(desc.grad))
 
