@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from model.geometry import Calibration
 from synth.frame import Dataset
+from synth.generate import GENERATOR_VERSION
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CACHE = REPO_ROOT / "var" / "cache" / "synthtown"
@@ -25,8 +26,9 @@ DEFAULT_CACHE = REPO_ROOT / "var" / "cache" / "synthtown"
 
 def ensure_town(seed: int, frames: int, cache_dir: Path = DEFAULT_CACHE) -> Path:
     """Path of the SynthTown render of ``seed`` with ``frames`` database frames, rendering it with
-    `prfusion synth` (the SynthTown engineer's generator) the first time."""
-    out = Path(cache_dir) / f"town-{seed}-f{frames}"
+    `prfusion synth` the first time. The generator version is part of the key, so a render made by an
+    older generator is never silently reused."""
+    out = Path(cache_dir) / f"town-{seed}-f{frames}-{GENERATOR_VERSION}"
     if (out / "manifest.json").is_file():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -34,7 +34,8 @@ __all__ = [
     "write_run",
 ]
 
-GENERATOR_VERSION = "synthtown-1"
+# Bump whenever a change alters rendered bytes: caches of renders (model/data.py) are keyed by it.
+GENERATOR_VERSION = "synthtown-2"
 DEFAULT_FRAMES = 120
 
 
