@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Regenerates the figures of docs/RESULTS.md through the HTTP API, exactly as an outside evaluation would:
+# renders the held-out towns, serves each shipped checkpoint on loopback, runs `prfusion eval` on each town,
+# and writes one comparison table per town.
+#   usage: scripts/results.sh [OUT_DIR=var/results] [VARIANTS="image-gem points late-fusion prfusion prfusion++"]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-var/results}
+VARIANTS=${VARIANTS:-"image-gem points late-fusion prfusion prfusion++"}
+TOWNS=${TOWNS:-"3001 3002"}
+PORT=${PORT:-8765}
+PY=${PY:-.venv/bin/python}
+TOKEN=results-operator-token
+mkdir -p "$OUT"
+for seed in $TOWNS; do
+  [ -f "$OUT/town-$seed/manifest.json" ] || $PY prfusion_cli.py synth --seed "$seed" --out "$OUT/town-$seed" --frames 120 --quiet
+done
+for variant in $VARIANTS; do
+  rm -rf "$OUT/var-$variant"
+  PRFUSION_API_KEYS="operator:$TOKEN" $PY prfusion_cli.py serve --port "$PORT" --data-dir "$OUT/var-$variant" \
+    --checkpoint "model/checkpoints/$variant.pt" > "$OUT/serve-$variant.log" 2>&1 &
+  server=$!
+  trap 'kill $server 2>/dev/null || true' EXIT
+  for seed in $TOWNS; do
+    $PY prfusion_cli.py eval --server "http://127.0.0.1:$PORT" --dataset "$OUT/town-$seed" --token "$TOKEN" \
+      --out "$OUT/report-$variant-$seed" --no-progress
+  done
+  kill $server; wait $server 2>/dev/null || true
+done
+for seed in $TOWNS; do
+  args=()
+  for variant in $VARIANTS; do args+=("$variant=$OUT/report-$variant-$seed/report.json"); done
+  $PY -m evaluation.report "${args[@]}" --out "$OUT/comparison-$seed" --title "SynthTown town $seed (held out)"
+done
+echo "results: $OUT/comparison-*/comparison.md"
