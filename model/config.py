@@ -61,6 +61,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
     },
     "gfm_tokens_2d": 16,
     "gfm_tokens_3d": 16,
+    # False: f_GFM is broadcast-added as in the paper. True: added through learnable scalar gates
+    # initialised at 0, so training starts from the per-modality features (an experiment, not a variant).
+    "gfm_gate": False,
     "lfm_window": [1, 1],
     "diffusion": {"k": 25, "solver": "rk4", "steps": 1, "key_dim": 32},
 }

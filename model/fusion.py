@@ -29,8 +29,13 @@ class GlobalFusion(nn.Module):
     """GFM: metric attention over 16 + 16 sampled tokens and both average-pooled tokens; its GeM
     summary f_GFM is broadcast-added to F2D and F3D, which then pass per-modality MLPs."""
 
-    def __init__(self, channels: int, attention_cfg: dict, tokens_2d: int, tokens_3d: int):
+    def __init__(
+        self, channels: int, attention_cfg: dict, tokens_2d: int, tokens_3d: int, gate: bool = False
+    ):
         super().__init__()
+        # Optional zero-initialised gates on the broadcast add (config "gfm_gate"); None = the paper's add.
+        self.gate_2d = nn.Parameter(torch.zeros(1)) if gate else None
+        self.gate_3d = nn.Parameter(torch.zeros(1)) if gate else None
         self.tokens_2d = tokens_2d
         self.tokens_3d = tokens_3d
         self.norm = nn.LayerNorm(channels)
@@ -62,8 +67,10 @@ class GlobalFusion(nn.Module):
         )
         fused = tokens + self.attention(self.norm(tokens))
         f_gfm = self.gem(fused)
-        f2d = self.mlp_2d(f2d + f_gfm[:, None, :])
-        f3d = self.mlp_3d(f3d + f_gfm[:, None, :]) * mask3d.unsqueeze(-1)
+        bias_2d = f_gfm if self.gate_2d is None else self.gate_2d * f_gfm
+        bias_3d = f_gfm if self.gate_3d is None else self.gate_3d * f_gfm
+        f2d = self.mlp_2d(f2d + bias_2d[:, None, :])
+        f3d = self.mlp_3d(f3d + bias_3d[:, None, :]) * mask3d.unsqueeze(-1)
         return f2d, f3d, f_gfm
 
 

@@ -47,8 +47,10 @@ class PlaceNet(nn.Module):
         if self.head == "fusion":
             att = config["attention"]
             if config["gfm"]:
-                self.gfm_in = GlobalFusion(c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"])
-                self.gfm_out = GlobalFusion(c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"])
+                gate = config.get("gfm_gate", False)  # checkpoints saved before the key existed lack it
+                gfm_args = (c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"], gate)
+                self.gfm_in = GlobalFusion(*gfm_args)
+                self.gfm_out = GlobalFusion(*gfm_args)
             if config["lfm"]:
                 grid = self.preprocess_config.feature_grid
                 self.lfm = LocalFusion(c, att, grid, tuple(config["lfm_window"]))
