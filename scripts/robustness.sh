@@ -5,7 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-var/results}
-VARIANTS=${VARIANTS:-"late-fusion prfusion prfusion++"}
+VARIANTS=${VARIANTS:-"image-gem late-fusion prfusion prfusion++"}
 TOWN=${TOWN:-3001}
 STRIDE=${STRIDE:-4}
 PORT=${PORT:-8766}
