@@ -96,6 +96,16 @@ async def search(
     return await state.in_store(run)
 
 
+def _timings(started: float, decoded: float, embedded: float, done: float) -> dict[str, float]:
+    """Per-stage server time of a query (ms), as returned in ``timing_ms``."""
+    return {
+        "decode": _ms(decoded - started),
+        "descriptor": _ms(embedded - decoded),
+        "search": _ms(done - embedded),
+        "total": _ms(done - started),
+    }
+
+
 @router.post(
     "/v1/query",
     response_model=QueryResponse,
@@ -124,12 +134,7 @@ async def query(
         results=results,
         lfm=rig.lfm,
         rig_id=rig.rig_id,
-        timing_ms={
-            "decode": _ms(decoded - started),
-            "descriptor": _ms(embedded - decoded),
-            "search": _ms(done - embedded),
-            "total": _ms(done - started),
-        },
+        timing_ms=_timings(started, decoded, embedded, done),
     )
 
 
@@ -172,12 +177,7 @@ async def query_batch(
             BatchQueryItem(results=r, lfm=rig.lfm, rig_id=rig.rig_id)
             for r, rig in zip(results, rigs, strict=True)
         ],
-        timing_ms={
-            "decode": _ms(decoded - started),
-            "descriptor": _ms(embedded - decoded),
-            "search": _ms(done - embedded),
-            "total": _ms(done - started),
-        },
+        timing_ms=_timings(started, decoded, embedded, done),
     )
 
 

@@ -3,63 +3,25 @@ untrained checkpoint, the real store in a temporary data directory; and a tiny S
 
 from __future__ import annotations
 
-import socket
-import threading
-import time
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-import uvicorn
 
 from model.checkpoint import init_checkpoint
 from service.app import create_app
-from service.client import PRFusionClient
 from service.settings import Settings
 from synth.layout import write_calib, write_frame, write_manifest, write_poses
 from synth.rig import SYNTHTOWN_CALIBRATION
 
+# One live-server helper and one tiny model for every suite that needs a real server (see tests/service).
+sys.path.append(str(Path(__file__).resolve().parents[1] / "service"))
+from service_testdata import TINY_MODEL, LiveServer
+
 OPERATOR_TOKEN = "operator-token-eval-0123456789"
 READER_TOKEN = "reader-token-eval-0123456789"
-TINY_MODEL = {
-    "channels": 32,
-    "preprocess": {"image_width": 64, "image_height": 48, "max_points": 1024, "max_tokens_3d": 64},
-    "image_backbone": {"widths": [8, 16, 32]},
-    "point_backbone": {"point_width": 16, "voxel_width": 32, "knn": 4, "message_layers": 1},
-    "attention": {"heads": 2, "steps": 1},
-    "gfm_tokens_2d": 8,
-    "gfm_tokens_3d": 8,
-    "diffusion": {"k": 8, "steps": 1, "key_dim": 16},
-}
-
-
-class LiveServer:
-    """uvicorn serving ``app`` on an OS-chosen loopback port, in a daemon thread."""
-
-    def __init__(self, app) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind(("127.0.0.1", 0))
-        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        self.server = uvicorn.Server(
-            uvicorn.Config(app, log_level="warning", access_log=False, lifespan="on")
-        )
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-
-    def start(self) -> LiveServer:
-        self.thread.start()
-        deadline = time.monotonic() + 60
-        while not self.server.started:
-            if time.monotonic() > deadline or not self.thread.is_alive():
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.02)
-        PRFusionClient(self.url).wait_ready(timeout=60)
-        return self
-
-    def stop(self) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=30)
 
 
 @pytest.fixture(scope="session")
