@@ -114,11 +114,17 @@ def _group(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def canonical_order(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     """Indices sorting points by (voxel cell, x, y, z, intensity): the same set gives the same order.
 
-    The cell is one packed int64 key whose order is the lexicographic order of (cx, cy, cz).
+    The cell is one packed int64 key whose order is the lexicographic order of (cx, cy, cz). Sorting by
+    (cell, x) alone gives the same order whenever no two points of a cell share x, which real scans
+    almost never do; that is checked, and only then are all five keys sorted (3x slower).
     """
     cells = np.floor(points[:, :3] / voxel_size_m).astype(np.int64) + _OFFSET
     packed = (cells[:, 0] << (2 * _BITS)) | (cells[:, 1] << _BITS) | cells[:, 2]
-    return np.lexsort((points[:, 3], points[:, 2], points[:, 1], points[:, 0], packed))
+    order = np.lexsort((points[:, 0], packed))
+    cell_sorted, x_sorted = packed[order], points[order, 0]
+    if np.any((cell_sorted[1:] == cell_sorted[:-1]) & (x_sorted[1:] == x_sorted[:-1])):
+        order = np.lexsort((points[:, 3], points[:, 2], points[:, 1], points[:, 0], packed))
+    return order
 
 
 def _segment_mean(values: np.ndarray, index: np.ndarray, n: int, counts: np.ndarray) -> np.ndarray:

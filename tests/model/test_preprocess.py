@@ -5,6 +5,7 @@ from model_testdata import synthetic_frame
 from model.geometry import Calibration, project_points
 from model.preprocess import (
     PreprocessConfig,
+    canonical_order,
     clean_points,
     preprocess_image,
     preprocess_points,
@@ -40,6 +41,26 @@ def test_point_order_does_not_change_anything():
     b = preprocess_points(pts[np.random.default_rng(1).permutation(len(pts))], CFG)
     for name in vars(a):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def _five_key_order(points: np.ndarray, voxel: float) -> np.ndarray:
+    cells = np.floor(points[:, :3] / voxel).astype(np.int64)
+    return np.lexsort(
+        (points[:, 3], points[:, 2], points[:, 1], points[:, 0], cells[:, 2], cells[:, 1], cells[:, 0])
+    )
+
+
+def test_canonical_order_is_the_five_key_order_with_and_without_ties():
+    rng = np.random.default_rng(3)
+    pts = np.concatenate([rng.uniform(-30, 30, (3000, 3)), rng.uniform(0, 1, (3000, 1))], axis=1)
+    assert np.array_equal(canonical_order(pts, 1.0), _five_key_order(pts, 1.0))
+    # points sharing cell and x (a quantised scan) must still be ordered by y, z, intensity
+    tied = pts.copy()
+    tied[:, 0] = np.round(tied[:, 0])
+    tied[::2, 1] = np.round(tied[::2, 1])
+    assert np.array_equal(canonical_order(tied, 1.0), _five_key_order(tied, 1.0))
+    shuffled = tied[rng.permutation(len(tied))]
+    assert np.array_equal(shuffled[canonical_order(shuffled, 1.0)], tied[canonical_order(tied, 1.0)])
 
 
 def test_caps_are_respected_and_keep_nearest_tokens():
