@@ -114,16 +114,23 @@ def _group(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def canonical_order(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     """Indices sorting points by (voxel cell, x, y, z, intensity): the same set gives the same order.
 
-    The cell is one packed int64 key whose order is the lexicographic order of (cx, cy, cz). Sorting by
-    (cell, x) alone gives the same order whenever no two points of a cell share x, which real scans
-    almost never do; that is checked, and only then are all five keys sorted (3x slower).
+    The cell is one packed int64 key whose order is the lexicographic order of (cx, cy, cz). Sorting
+    by (cell, x) is 3x cheaper than by all five keys; the few runs of points sharing cell and x (a
+    float32 scan has one or two per frame) are then ordered by (y, z, intensity) among themselves.
     """
     cells = np.floor(points[:, :3] / voxel_size_m).astype(np.int64) + _OFFSET
     packed = (cells[:, 0] << (2 * _BITS)) | (cells[:, 1] << _BITS) | cells[:, 2]
     order = np.lexsort((points[:, 0], packed))
     cell_sorted, x_sorted = packed[order], points[order, 0]
-    if np.any((cell_sorted[1:] == cell_sorted[:-1]) & (x_sorted[1:] == x_sorted[:-1])):
-        order = np.lexsort((points[:, 3], points[:, 2], points[:, 1], points[:, 0], packed))
+    tied = (cell_sorted[1:] == cell_sorted[:-1]) & (x_sorted[1:] == x_sorted[:-1])
+    if tied.any():
+        starts_run = np.concatenate([[True], ~tied])
+        run_id = np.cumsum(starts_run) - 1
+        run_len = np.bincount(run_id)
+        in_tie = np.flatnonzero(run_len[run_id] > 1)
+        members = order[in_tie]
+        rest = np.lexsort((points[members, 3], points[members, 2], points[members, 1], run_id[in_tie]))
+        order[in_tie] = members[rest]
     return order
 
 
