@@ -4,18 +4,29 @@ It is a cache of SQLite, rebuilt or replayed at start, and it is *not* thread-sa
 store guards it with a reader/writer lock (many searches at once, mutations exclusive).
 
 * ``flat``: ``IndexIDMap2(IndexFlatL2)``, exact; deletions are real (``remove_ids``).
-* ``hnsw``: ``IndexIDMap2(IndexHNSWFlat)``; HNSW cannot remove, so deleted seqs become tombstones
-  that every search excludes with an ``IDSelector`` (the graph still routes through them), and the
-  store compacts the index when tombstones pile up.
+* ``ivf`` (the default ANN): ``IndexIDMap2(IndexRefineFlat(IndexIVFPQFastScan))``: k-means cells
+  (nlist ~ 4 sqrt(N)), 4-bit PQ codes scanned with SIMD look-up tables in ``nprobe`` = nlist / 8 cells,
+  and the best ``k_factor`` x k candidates re-ranked by exact L2 on the stored vectors. It is trained on
+  the vectors it is built from (a sample), so it is only ever made by :meth:`PlaceIndex.build`; the store
+  re-trains it when the store has grown enough that the cells are too coarse. Fast-scan ignores FAISS ID
+  selectors, so tombstones and section filters are applied to an over-fetched candidate list instead.
+* ``hnsw``: ``IndexIDMap2(IndexHNSWFlat)``. At 1M random 384-d vectors it needed ef 1024 and 10 ms for
+  the recall ``ivf`` reaches in 0.8 ms, and 49 minutes to build against 2 (docs/BENCHMARKS.md).
 
-Section filtering: a flat index scans with an ``IDSelectorBatch`` of the section's seqs (exact); an HNSW
-index answers sections up to ``exact_section_max`` places by exact search over their vectors (small
-map sections are the common case and HNSW recall collapses under very selective filters) and larger
-ones through the graph with the selector, falling back to exact search when the graph returns too few.
+HNSW and IVF cannot remove, so deleted seqs become tombstones that every search excludes (HNSW with an
+``IDSelector``; the graph still routes through them), and the store compacts the index when tombstones
+pile up.
+
+Section filtering: a flat index scans with an ``IDSelectorBatch`` of the section's seqs (exact); the ANN
+indexes answer sections up to ``exact_section_max`` places by exact search over their vectors (small
+map sections are the common case and ANN recall collapses under very selective filters) and larger
+ones through the ANN (HNSW with the selector, IVF over-fetching and filtering), falling back to exact
+search when the ANN returns too few.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 
@@ -25,8 +36,11 @@ from tqdm import tqdm
 
 from index.types import Hit
 
-INDEX_TYPES = ("flat", "hnsw")
+INDEX_TYPES = ("flat", "hnsw", "ivf")
 _BUILD_CHUNK = 20_000
+_IVF_TRAIN_PER_CELL = 50  # k-means sample: 50 vectors per cell (FAISS warns below 39)
+_IVF_MAX_FETCH = 1_024  # over-fetch cap for post-filtered IVF searches; beyond it, exact search
+_IVF_MIN_FETCH = 16  # x k_factor PQ candidates re-ranked at least (cheap, and saves tiny-k recall)
 
 
 @dataclass(frozen=True)
@@ -34,10 +48,14 @@ class AnnConfig:
     """How the store chooses and tunes its FAISS index; recorded in ``info()["params"]``."""
 
     flat_max: int = 50_000  # exact flat search up to this many places, then ``ann``
-    ann: str = "hnsw"  # "hnsw", or "flat" to stay exact at any size
+    ann: str = "ivf"  # "ivf", "hnsw", or "flat" to stay exact at any size
     hnsw_m: int = 32
     ef_construction: int = 200
     ef_search: int = 128
+    ivf_nlist: int = 0  # 0: the power of two nearest 4 sqrt(places) at build time
+    ivf_nprobe: int = 0  # 0: nlist / 8 (recall@1 1.0 on 1M random revisit queries, docs/BENCHMARKS.md)
+    ivf_k_factor: int = 4  # PQ candidates re-ranked exactly per requested neighbour
+    ivf_min_places: int = 1_000  # too few vectors to train cells below this: such a store stays flat
     exact_section_max: int = 20_000
 
     def __post_init__(self) -> None:
@@ -45,20 +63,58 @@ class AnnConfig:
             raise ValueError(f"unknown ann type {self.ann!r}; choose one of {', '.join(INDEX_TYPES)}")
         if self.flat_max < 0 or self.hnsw_m < 2 or self.ef_construction < 1 or self.ef_search < 1:
             raise ValueError(f"invalid index parameters: {self}")
+        if self.ivf_nlist < 0 or self.ivf_nprobe < 0 or self.ivf_k_factor < 1 or self.ivf_min_places < 16:
+            raise ValueError(f"invalid IVF parameters: {self}")
 
     def index_type_for(self, places: int) -> str:
         """The index type a store of ``places`` places should use."""
-        return "flat" if self.ann == "flat" or places <= self.flat_max else self.ann
+        if self.ann == "flat" or places <= self.flat_max:
+            return "flat"
+        if self.ann == "ivf" and places < self.ivf_min_places:
+            return "flat"
+        return self.ann
+
+    def nlist_for(self, places: int) -> int:
+        """IVF cells for a build over ``places`` vectors (at least 39 training vectors per cell)."""
+        if self.ivf_nlist:
+            return max(1, min(self.ivf_nlist, places // 39))
+        target = 4.0 * math.sqrt(max(places, 1))
+        return max(1, min(2 ** round(math.log2(target)), places // 39))
+
+    def nprobe_for(self, nlist: int) -> int:
+        return min(nlist, self.ivf_nprobe or max(1, nlist // 8))
 
 
-def new_faiss_index(dim: int, index_type: str, config: AnnConfig) -> faiss.IndexIDMap2:
-    """An empty FAISS index of the given type, with stable int64 ids (the store's seq)."""
+def ivf_factory_string(dim: int, nlist: int) -> str:
+    """4-bit fast-scan PQ, 8 dimensions per sub-quantizer (2 for small dims, at least 16 sub-quantizers)
+    where the dimension allows, else 8-bit scalar codes; exact re-ranking on top."""
+    if dim % 16:
+        return f"IVF{nlist},SQ8,RFlat"
+    return f"IVF{nlist},PQ{max(dim // 8, min(dim // 2, 16))}x4fs,RFlat"
+
+
+def new_faiss_index(
+    dim: int, index_type: str, config: AnnConfig, train: np.ndarray | None = None
+) -> faiss.IndexIDMap2:
+    """An empty FAISS index of the given type, with stable int64 ids (the store's seq).
+
+    ``ivf`` is trained here on ``train`` (a deterministic sample of it): the vectors it will hold."""
     if index_type == "flat":
         inner = faiss.IndexFlatL2(dim)
     elif index_type == "hnsw":
         inner = faiss.IndexHNSWFlat(dim, config.hnsw_m)
         inner.hnsw.efConstruction = config.ef_construction
         inner.hnsw.efSearch = config.ef_search
+    elif index_type == "ivf":
+        if train is None or len(train) < config.ivf_min_places:
+            raise ValueError(
+                f"an IVF index is trained on at least {config.ivf_min_places} of the vectors it holds"
+            )
+        nlist = config.nlist_for(len(train))
+        inner = faiss.index_factory(dim, ivf_factory_string(dim, nlist))
+        sample_size = min(len(train), nlist * _IVF_TRAIN_PER_CELL)
+        picks = np.sort(np.random.default_rng(0).choice(len(train), size=sample_size, replace=False))
+        inner.train(np.ascontiguousarray(train[picks], dtype=np.float32))
     else:
         raise ValueError(f"unknown index type {index_type!r}")
     return faiss.IndexIDMap2(inner)
@@ -71,6 +127,8 @@ def index_type_of(index: faiss.Index) -> str:
     inner = faiss.downcast_index(index.index)
     if isinstance(inner, faiss.IndexHNSWFlat):
         return "hnsw"
+    if isinstance(inner, faiss.IndexRefineFlat):
+        return "ivf"
     if isinstance(inner, faiss.IndexFlatL2):
         return "flat"
     raise ValueError(f"unsupported inner index {type(inner).__name__}")
@@ -90,11 +148,12 @@ class PlaceIndex:
         config: AnnConfig,
         faiss_index: faiss.IndexIDMap2 | None = None,
         index_type: str = "flat",
+        train: np.ndarray | None = None,
     ) -> None:
         self.dim = dim
         self.config = config
         self.faiss_index = (
-            faiss_index if faiss_index is not None else new_faiss_index(dim, index_type, config)
+            faiss_index if faiss_index is not None else new_faiss_index(dim, index_type, config, train)
         )
         self.index_type = index_type_of(self.faiss_index)
         if self.faiss_index.d != dim:
@@ -126,7 +185,19 @@ class PlaceIndex:
             hnsw = faiss.downcast_index(self.faiss_index.index).hnsw
             out["hnsw_m"] = int(hnsw.nb_neighbors(1))
             out["ef_construction"] = int(hnsw.efConstruction)
+        if self.index_type == "ivf":
+            ivf = faiss.extract_index_ivf(self.faiss_index.index)
+            out["ivf_nlist"] = int(ivf.nlist)
+            out["ivf_nprobe"] = self.config.nprobe_for(int(ivf.nlist))
+            out["ivf_codes"] = ivf_factory_string(self.dim, int(ivf.nlist))
         return out
+
+    @property
+    def ivf_nlist(self) -> int:
+        """Cells of an IVF index (0 for other types): the store re-trains when they grow too coarse."""
+        if self.index_type != "ivf":
+            return 0
+        return int(faiss.extract_index_ivf(self.faiss_index.index).nlist)
 
     # ---- mutation (caller holds the exclusive lock) -----------------------------------------
     def add(
@@ -146,7 +217,7 @@ class PlaceIndex:
             self._invalidate_section(section)
 
     def remove(self, seqs: Iterable[int]) -> int:
-        """Remove entries: really for flat, as tombstones for HNSW. Unknown seqs are ignored."""
+        """Remove entries: really for flat, as tombstones for HNSW and IVF. Unknown seqs are ignored."""
         gone = [seq for seq in seqs if seq in self._labels]
         for seq in gone:
             _, section = self._labels.pop(seq)
@@ -205,25 +276,54 @@ class PlaceIndex:
             candidates = self.live_count
             if candidates == 0:
                 return [[] for _ in range(n_queries)]
-            selector = self._exclude[0] if self._exclude else None
         else:
             members = self._sections.get(section)
             if not members:
                 return [[] for _ in range(n_queries)]
             candidates = len(members)
             small = candidates <= self.config.exact_section_max or candidates * 10 < self.faiss_index.ntotal
-            if self.index_type == "hnsw" and small:
+            if self.index_type != "flat" and small:
                 return self._exact(queries, k, self._section_ids(section))
-            selector = self._section_selector(section)
         k_eff = min(k, candidates)
-        squared, ids = self.faiss_index.search(queries, k_eff, params=self._search_params(selector, k_eff))
-        results = [self._hits(squared[row], ids[row]) for row in range(n_queries)]
+        if self.index_type == "ivf":
+            results = self._ivf_candidates(queries, k_eff, candidates, section)
+        else:
+            if section is None:
+                selector = self._exclude[0] if self._exclude else None
+            else:
+                selector = self._section_selector(section)
+            params = self._search_params(selector, k_eff)
+            squared, ids = self.faiss_index.search(queries, k_eff, params=params)
+            results = [self._hits(squared[row], ids[row]) for row in range(n_queries)]
         short = [row for row, hits in enumerate(results) if len(hits) < k_eff]
-        if short:  # the graph could not reach k live entries: answer those queries exactly
+        if short:  # the ANN could not reach k live entries: answer those queries exactly
             pool = self._section_ids(section) if section is not None else np.fromiter(self._labels, np.int64)
             exact = self._exact(queries[short], k_eff, pool)
             for row, hits in zip(short, exact, strict=True):
                 results[row] = hits
+        return results
+
+    def _ivf_candidates(
+        self, queries: np.ndarray, k: int, candidates: int, section: str | None
+    ) -> list[list[Hit]]:
+        """IVF search over-fetching in proportion to what the filter (tombstones, section) drops."""
+        total = self.faiss_index.ntotal
+        fetch = min(total, _IVF_MAX_FETCH, math.ceil((k + 4) * total / candidates))
+        ivf = faiss.extract_index_ivf(self.faiss_index.index)
+        base = faiss.SearchParametersIVF()
+        base.nprobe = self.config.nprobe_for(int(ivf.nlist))
+        params = faiss.IndexRefineSearchParameters()
+        params.k_factor = float(self.config.ivf_k_factor)
+        params.base_index_params = base
+        squared, ids = self.faiss_index.search(
+            queries, max(fetch, k, min(total, _IVF_MIN_FETCH)), params=params
+        )
+        results = []
+        for row in range(len(queries)):
+            hits = self._hits(squared[row], ids[row])
+            if section is not None:
+                hits = [hit for hit in hits if self._labels[hit.seq][1] == section]
+            results.append(hits[:k])
         return results
 
     def _search_params(self, selector: faiss.IDSelector | None, k: int) -> faiss.SearchParameters | None:
@@ -308,8 +408,9 @@ class PlaceIndex:
         sections: Sequence[str],
         index_type: str | None = None,
     ) -> PlaceIndex:
-        """A fresh index of the type ``config`` picks for this many places (or ``index_type``)."""
+        """A fresh index of the type ``config`` picks for this many places (or ``index_type``),
+        trained on ``vectors`` where the type needs training."""
         chosen = index_type or config.index_type_for(len(seqs))
-        index = cls(dim, config, index_type=chosen)
+        index = cls(dim, config, index_type=chosen, train=vectors if chosen == "ivf" else None)
         index.add(seqs, vectors, place_ids, sections)
         return index

@@ -133,10 +133,13 @@ class PlaceStore:
         *,
         flat_max: int = 50_000,
         snapshot_every: int = 5_000,
-        ann: str = "hnsw",
+        ann: str = "ivf",
         hnsw_m: int = 32,
         ef_construction: int = 200,
         ef_search: int = 128,
+        ivf_nlist: int = 0,
+        ivf_nprobe: int = 0,
+        ivf_min_places: int = 1_000,
         exact_section_max: int = 20_000,
     ) -> None:
         if int(dim) <= 0:
@@ -153,6 +156,9 @@ class PlaceStore:
             hnsw_m=hnsw_m,
             ef_construction=ef_construction,
             ef_search=ef_search,
+            ivf_nlist=ivf_nlist,
+            ivf_nprobe=ivf_nprobe,
+            ivf_min_places=ivf_min_places,
             exact_section_max=exact_section_max,
         )
         try:
@@ -255,8 +261,12 @@ class PlaceStore:
         else:
             if index.index_type == "flat" and self._config.index_type_for(index.live_count) != "flat":
                 index = self._rebuilt_from(index)
-            elif index.index_type == "hnsw" and self._config.ann == "flat":
-                logger.warning("snapshot is HNSW but the store is configured flat; rebuilding")
+            elif index.index_type != "flat" and index.index_type != self._config.ann:
+                logger.warning(
+                    "snapshot index is %s but the store is configured %s; rebuilding",
+                    index.index_type,
+                    self._config.ann,
+                )
                 index = self._build_from_db(len(labels))
         return index
 
@@ -334,16 +344,35 @@ class PlaceStore:
         return replayed
 
     def _build_from_db(self, places: int) -> PlaceIndex:
-        """A fresh index of every place in SQLite, of the type the store's size calls for."""
+        """A fresh index of every place in SQLite, of the type the store's size calls for.
+
+        Flat and HNSW are filled chunk by chunk; IVF is trained on the vectors it holds, so those are
+        read whole first."""
         started = time.perf_counter()
-        index = PlaceIndex(self.dim, self._config, index_type=self._config.index_type_for(places))
+        index_type = self._config.index_type_for(places)
+        index = PlaceIndex(self.dim, self._config, index_type=index_type) if index_type != "ivf" else None
+        chunks: list[tuple[list[int], np.ndarray, list[str], list[str]]] = []
         bar = tqdm(total=places, desc="rebuild index", unit="place", disable=places < 100_000)
         with bar, self._read_conn() as conn:
             cursor = conn.execute("SELECT seq, place_id, section, descriptor FROM places ORDER BY seq")
             while rows := cursor.fetchmany(_REPLAY_CHUNK):
                 vectors = np.stack([db.blob_to_descriptor(row[3], self.dim) for row in rows])
-                index.add([r[0] for r in rows], vectors, [r[1] for r in rows], [r[2] for r in rows])
+                chunk = ([r[0] for r in rows], vectors, [r[1] for r in rows], [r[2] for r in rows])
+                if index is None:
+                    chunks.append(chunk)
+                else:
+                    index.add(*chunk)
                 bar.update(len(rows))
+        if index is None:
+            index = PlaceIndex.build(
+                self.dim,
+                self._config,
+                np.asarray([seq for c in chunks for seq in c[0]], dtype=np.int64),
+                np.concatenate([c[1] for c in chunks]),
+                [pid for c in chunks for pid in c[2]],
+                [sec for c in chunks for sec in c[3]],
+                index_type="ivf",
+            )
         self._snapshot_seq = 0
         logger.info(
             "built %s index of %d places from SQLite in %.2f s",
@@ -540,7 +569,8 @@ class PlaceStore:
                 self._index = index
 
     def _maybe_reshape(self) -> None:
-        """Switch flat -> ANN when the store outgrows ``flat_max``; compact HNSW full of tombstones."""
+        """Switch flat -> ANN when the store outgrows ``flat_max``; compact an ANN full of tombstones;
+        re-train an IVF whose cells were sized for a store a quarter of today's size or less."""
         index = self._index
         wanted = self._config.index_type_for(index.live_count)
         grow = index.index_type == "flat" and wanted != "flat"
@@ -548,7 +578,8 @@ class PlaceStore:
         compact = (
             tombstones >= COMPACT_MIN_TOMBSTONES and tombstones > COMPACT_RATIO * index.faiss_index.ntotal
         )
-        if grow or compact:
+        coarse = index.index_type == "ivf" and self._config.nlist_for(index.live_count) >= 2 * index.ivf_nlist
+        if grow or compact or coarse:
             new = self._rebuilt_from(index)  # searches keep using the old index meanwhile
             with self._index_lock.write():
                 self._index = new

@@ -2,7 +2,8 @@
 
 Usage: python crash_writer.py DATA_DIR FIRST_BATCH. Prints ``READY`` once the store is open, then
 ``ACK <batch>`` (flushed) after every ``add`` returned; the parent SIGKILLs it at a random moment.
-Small ``flat_max`` and ``snapshot_every`` make kills land in HNSW switches and snapshot writes too.
+Small ``flat_max`` and ``snapshot_every`` make kills land in flat -> IVF switches, IVF re-training as the
+store grows, and snapshot writes too.
 """
 
 from __future__ import annotations
@@ -43,7 +44,9 @@ def batch_records(batch: int) -> list[PlaceRecord]:
 
 def main() -> None:
     data_dir, batch = sys.argv[1], int(sys.argv[2])
-    store = PlaceStore(data_dir, DIM, SHA, flat_max=FLAT_MAX, snapshot_every=SNAPSHOT_EVERY)
+    store = PlaceStore(
+        data_dir, DIM, SHA, flat_max=FLAT_MAX, snapshot_every=SNAPSHOT_EVERY, ivf_min_places=FLAT_MAX
+    )
     print("READY", flush=True)
     while True:
         store.add(batch_records(batch))

@@ -38,6 +38,41 @@ def test_hnsw_tombstones_filtered_and_k_still_returned():
     assert index.remove([1, 999]) == 0  # already gone / unknown
 
 
+IVF_SMALL = AnnConfig(flat_max=0, ivf_min_places=16)
+
+
+def test_ivf_tombstones_filtered_and_k_still_returned():
+    vectors = unit(4, 60)
+    seqs = np.arange(1, 61)
+    index = PlaceIndex.build(DIM, IVF_SMALL, seqs, vectors, [f"p{i}" for i in seqs], ["a"] * 60)
+    assert index.index_type == "ivf"
+    assert index.remove(range(1, 49)) == 48 and index.tombstone_count == 48
+    assert index.faiss_index.ntotal == 60  # the IVF keeps them; searches drop them
+    live = vectors[48:]  # seqs 49..60
+    for query, row in zip(vectors[:3], index.search(vectors[:3], k=10), strict=True):
+        nearest = np.argsort(((live - query) ** 2).sum(axis=1))[:10] + 49
+        assert [h.seq for h in row] == nearest.tolist()
+
+
+def test_large_ivf_section_is_filtered_and_exact():
+    # every cell probed: what is checked here is the filtering, not the cells' recall
+    config = AnnConfig(flat_max=0, ivf_min_places=16, exact_section_max=0, ivf_nprobe=64)
+    vectors = unit(5, 80)
+    sections = ["big"] * 60 + ["x"] * 20
+    index = PlaceIndex.build(DIM, config, np.arange(80), vectors, [f"p{i}" for i in range(80)], sections)
+    query = vectors[70:71]  # a place of section x: its own cell is full of places outside "big"
+    hits = index.search(query, k=20, section="big")[0]
+    squared = ((vectors[:60] - query) ** 2).sum(axis=1)
+    assert [h.seq for h in hits] == np.argsort(squared)[:20].tolist()
+
+
+def test_ivf_needs_enough_vectors_to_train():
+    with pytest.raises(ValueError, match="trained on at least 16"):
+        PlaceIndex(DIM, IVF_SMALL, index_type="ivf")
+    assert AnnConfig(ivf_min_places=1000).index_type_for(999) == "flat"
+    assert AnnConfig(flat_max=10, ivf_min_places=1000).index_type_for(1000) == "ivf"
+
+
 def test_flat_removal_is_real():
     index = PlaceIndex(DIM, AnnConfig(), index_type="flat")
     index.add([5, 6, 7], unit(1, 3), ["a", "b", "c"], ["s", "s", "t"])
@@ -134,7 +169,9 @@ def test_revisit_queries_are_nearest_to_their_source():
     assert np.percentile(np.sort(cosine, axis=1)[:, -2], 90) < 0.5
 
 
-@pytest.mark.parametrize("bad", [{"ann": "lsh"}, {"hnsw_m": 1}, {"flat_max": -1}])
+@pytest.mark.parametrize(
+    "bad", [{"ann": "lsh"}, {"hnsw_m": 1}, {"flat_max": -1}, {"ivf_nprobe": -1}, {"ivf_min_places": 2}]
+)
 def test_ann_config_rejects_bad_parameters(bad):
     with pytest.raises(ValueError):
         AnnConfig(**bad)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 
 from index.rwlock import ReadWriteLock
 from index.store import PlaceStore
@@ -32,9 +33,14 @@ def batch_records(batch: int) -> list[PlaceRecord]:
     return records
 
 
-def test_parallel_search_and_writes(tmp_path):
-    # flat_max=100 makes the flat -> HNSW switch happen while searches are running.
-    store = PlaceStore(tmp_path, DIM, SHA, flat_max=100, snapshot_every=50)
+# flat_max=100 makes the flat -> ANN switch (and, for IVF, re-training as the store grows) happen while
+# searches are running.
+KINDS = {"hnsw": {"ann": "hnsw"}, "ivf": {"ann": "ivf", "ivf_min_places": 100}}
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_parallel_search_and_writes(tmp_path, kind):
+    store = PlaceStore(tmp_path, DIM, SHA, flat_max=100, snapshot_every=50, **KINDS[kind])
     current = [0]
     errors: list[BaseException] = []
     seen_sizes: list[int] = []
@@ -83,11 +89,11 @@ def test_parallel_search_and_writes(tmp_path):
         expected = created[0] - deleted[0]
         assert store.count() == expected
         assert sum(n for _, n in store.sections()) == expected
-        assert store.info()["index_type"] == "hnsw"
+        assert store.info()["index_type"] == kind
         assert BATCH in seen_sizes  # searchers did overlap with the writes
     finally:
         store.close()
-    with PlaceStore(tmp_path, DIM, SHA, flat_max=100) as reopened:
+    with PlaceStore(tmp_path, DIM, SHA, flat_max=100, **KINDS[kind]) as reopened:
         assert reopened.count() == expected
 
 

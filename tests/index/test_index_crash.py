@@ -57,6 +57,7 @@ def check_store(data_dir: Path, acked: set[int]) -> int:
         crash_writer.SHA,
         flat_max=crash_writer.FLAT_MAX,
         snapshot_every=crash_writer.SNAPSHOT_EVERY,
+        ivf_min_places=crash_writer.FLAT_MAX,
     ) as store:
         per_batch: collections.Counter[int] = collections.Counter()
         after = None

@@ -73,9 +73,17 @@ def search_all(store: PlaceStore, queries, **kwargs):
     ]
 
 
-def populate(path: Path, records, *, flat_max: int) -> PlaceStore:
+# Store options per index kind: tiny stores switch to the ANN after 8 places.
+KINDS = {
+    "flat": {"flat_max": 10_000},
+    "hnsw": {"flat_max": 8, "ann": "hnsw"},
+    "ivf": {"flat_max": 8, "ann": "ivf", "ivf_min_places": 16},
+}
+
+
+def populate(path: Path, records, **kind) -> PlaceStore:
     """A store with a snapshot, then more adds, a replace and deletes on both sides of the snapshot."""
-    store = PlaceStore(path, DIM, SHA, flat_max=flat_max, snapshot_every=0)
+    store = PlaceStore(path, DIM, SHA, snapshot_every=0, **kind)
     store.add(records(30, sections=3))
     snap = store.snapshot()
     assert snap["seq"] == 30
@@ -87,22 +95,22 @@ def populate(path: Path, records, *, flat_max: int) -> PlaceStore:
     return store
 
 
-@pytest.mark.parametrize("flat_max", [10_000, 8], ids=["flat", "hnsw"])
-def test_replay_after_restart_gives_the_same_results(tmp_path, records, vectors, caplog, flat_max):
-    store = populate(tmp_path, records, flat_max=flat_max)
+@pytest.mark.parametrize("kind", KINDS)
+def test_replay_after_restart_gives_the_same_results(tmp_path, records, vectors, caplog, kind):
+    store = populate(tmp_path, records, **KINDS[kind])
     queries = vectors(11, 6)
     before = (search_all(store, queries, k=8), search_all(store, queries, k=4, section="s1"))
     info_before = store.info()
     store.close()
     with caplog.at_level(logging.INFO, logger="prfusion.index"):
-        reopened = PlaceStore(tmp_path, DIM, SHA, flat_max=flat_max, snapshot_every=0)
+        reopened = PlaceStore(tmp_path, DIM, SHA, snapshot_every=0, **KINDS[kind])
     assert "loaded index snapshot at seq 30" in caplog.text
     assert "replayed 10 newer places, dropped 2 deleted" in caplog.text
     with reopened:
         after = (search_all(reopened, queries, k=8), search_all(reopened, queries, k=4, section="s1"))
         assert after == before
         assert reopened.count() == 38
-        assert reopened.info()["index_type"] == info_before["index_type"]
+        assert reopened.info()["index_type"] == info_before["index_type"] == kind
         assert reopened.info()["snapshot_seq"] == 30
 
 
@@ -138,25 +146,26 @@ def damage_garbage(path: Path, other: Path) -> None:
         (damage_garbage, "bad magic"),
     ],
 )
-@pytest.mark.parametrize("flat_max", [10_000, 8], ids=["flat", "hnsw"])
+@pytest.mark.parametrize("kind", KINDS)
 def test_bad_snapshot_is_discarded_and_rebuilt(
-    tmp_path, records, vectors, brute, caplog, damage, reason, flat_max
+    tmp_path, records, vectors, brute, caplog, damage, reason, kind
 ):
-    store = populate(tmp_path / "main", records, flat_max=flat_max)
+    store = populate(tmp_path / "main", records, **KINDS[kind])
     queries = vectors(12, 5)
     before = search_all(store, queries, k=6)
     store.close()
-    with PlaceStore(tmp_path / "other", DIM, SHA, flat_max=flat_max) as other:
+    with PlaceStore(tmp_path / "other", DIM, SHA, **KINDS[kind]) as other:
         other.add(records(35, seed=99, prefix="o"))
         other.snapshot()
     damage(tmp_path / "main" / SNAPSHOT_FILENAME, tmp_path / "other")
     with caplog.at_level(logging.INFO, logger="prfusion.index"):
-        reopened = PlaceStore(tmp_path / "main", DIM, SHA, flat_max=flat_max)
+        reopened = PlaceStore(tmp_path / "main", DIM, SHA, **KINDS[kind])
     assert "discarding the index snapshot" in caplog.text
     assert reason in caplog.text
     assert "rebuilding from SQLite (38 places)" in caplog.text
     with reopened:
         assert reopened.info()["snapshot_seq"] == 0
+        assert reopened.info()["index_type"] == kind
         assert search_all(reopened, queries, k=6) == before
         assert all(pid.startswith("p") for hits in before for pid, _, _ in hits)
 
@@ -187,8 +196,9 @@ def test_periodic_snapshots_and_stale_temp_cleanup(tmp_path, records):
     assert not stale.exists()
 
 
-def test_older_snapshot_of_same_store_still_replays_correctly(tmp_path, records, vectors):
-    store = populate(tmp_path, records, flat_max=8)  # snapshot at seq 30, then 11 more changes
+@pytest.mark.parametrize("kind", ["hnsw", "ivf"])
+def test_older_snapshot_of_same_store_still_replays_correctly(tmp_path, records, vectors, kind):
+    store = populate(tmp_path, records, **KINDS[kind])  # snapshot at seq 30, then 11 more changes
     saved = (tmp_path / SNAPSHOT_FILENAME).read_bytes()
     store.add(records(5, start=50))
     store.snapshot()
@@ -197,7 +207,7 @@ def test_older_snapshot_of_same_store_still_replays_correctly(tmp_path, records,
     before = search_all(store, queries, k=5)
     store.close()
     (tmp_path / SNAPSHOT_FILENAME).write_bytes(saved)
-    with PlaceStore(tmp_path, DIM, SHA, flat_max=8) as reopened:
+    with PlaceStore(tmp_path, DIM, SHA, **KINDS[kind]) as reopened:
         assert reopened.info()["snapshot_seq"] == 30
         assert search_all(reopened, queries, k=5) == before
 

@@ -1,4 +1,7 @@
-"""Search through the store: exact answers, L2 (not squared), sections, deletions, flat and HNSW."""
+"""Search through the store: exact answers, L2 (not squared), sections, deletions, flat, HNSW and IVF.
+
+Tiny stores make the ANN indexes exact (HNSW explores all of a small graph; IVF re-ranks every vector),
+so every kind must give brute force's answers here; approximate recall is the bench's job."""
 
 from __future__ import annotations
 
@@ -10,12 +13,16 @@ from index.types import DescriptorMismatchError
 
 DIM = 16
 SHA = "a" * 64
-# flat_max=10_000 keeps the store flat; flat_max=8 forces HNSW after the first few adds.
-INDEX_KINDS = {"flat": 10_000, "hnsw": 8}
+# flat_max=10_000 keeps the store flat; flat_max=8 forces the ANN after the first few adds.
+INDEX_KINDS = {
+    "flat": {"flat_max": 10_000},
+    "hnsw": {"flat_max": 8, "ann": "hnsw"},
+    "ivf": {"flat_max": 8, "ann": "ivf", "ivf_min_places": 16},
+}
 
 
 def open_store(path, kind: str, **kwargs) -> PlaceStore:
-    return PlaceStore(path, DIM, SHA, flat_max=INDEX_KINDS[kind], **kwargs)
+    return PlaceStore(path, DIM, SHA, **INDEX_KINDS[kind], **kwargs)
 
 
 def as_pairs(hits):
@@ -73,7 +80,7 @@ def test_deleted_places_never_come_back(tmp_path, records, brute, kind):
         store.delete("p0004")
         store.delete_section("s1")  # every odd id
         live = {r.place_id: r.descriptor for r in batch if r.section == "s0" and r.place_id != "p0004"}
-        if kind == "hnsw":
+        if kind != "flat":
             assert store.info()["params"]["tombstones"] == 21
         # Query exactly at deleted places: the nearest live ones must come back instead, k of them.
         queries = np.stack([batch[4].descriptor, batch[7].descriptor, batch[0].descriptor])
@@ -109,7 +116,7 @@ def test_query_validation(tmp_path):
 
 
 def test_switches_to_hnsw_past_flat_max_and_records_params(tmp_path, records):
-    with PlaceStore(tmp_path, DIM, SHA, flat_max=10, hnsw_m=12, ef_search=40) as store:
+    with PlaceStore(tmp_path, DIM, SHA, flat_max=10, ann="hnsw", hnsw_m=12, ef_search=40) as store:
         store.add(records(10))
         assert store.info()["index_type"] == "flat"
         store.add(records(1, start=10))
@@ -121,6 +128,22 @@ def test_switches_to_hnsw_past_flat_max_and_records_params(tmp_path, records):
     assert info["params"]["flat_max"] == 10
 
 
+def test_switches_to_ivf_past_flat_max_and_retrains_as_it_grows(tmp_path, records, vectors):
+    with PlaceStore(tmp_path, DIM, SHA, flat_max=10, ivf_min_places=16) as store:
+        store.add(records(12))
+        assert store.info()["index_type"] == "flat"  # past flat_max but too few to train cells
+        store.add(records(8, start=12))
+        info = store.info()
+        assert info["index_type"] == "ivf" and info["params"]["ann"] == "ivf"
+        assert info["params"]["ivf_nlist"] == 1 and info["params"]["ivf_nprobe"] == 1
+        assert info["params"]["ivf_codes"] == "IVF1,PQ8x4fs,RFlat"
+        batch = records(200, start=20, seed=3)
+        store.add(batch)  # 220 places: cells sized for 20 are too coarse -> re-trained
+        assert store.info()["params"]["ivf_nlist"] == 220 // 39
+        revisit = batch[57].descriptor + 0.01 * vectors(9, 1)[0]
+        assert store.search(revisit[None], k=3)[0][0].place_id == batch[57].place_id
+
+
 def test_ann_flat_stays_exact_at_any_size(tmp_path, records):
     with PlaceStore(tmp_path, DIM, SHA, flat_max=5, ann="flat") as store:
         store.add(records(20))
@@ -129,8 +152,9 @@ def test_ann_flat_stays_exact_at_any_size(tmp_path, records):
         PlaceStore(tmp_path / "x", DIM, SHA, ann="ivf-magic")
 
 
-def test_rebuild_drops_tombstones_and_keeps_answers(tmp_path, records, vectors):
-    with open_store(tmp_path, "hnsw") as store:
+@pytest.mark.parametrize("kind", ["hnsw", "ivf"])
+def test_rebuild_drops_tombstones_and_keeps_answers(tmp_path, records, vectors, kind):
+    with open_store(tmp_path, kind) as store:
         store.add(records(30))
         store.delete_section("s0")
         before = [as_pairs(h) for h in store.search(vectors(3, 4), k=3)]
