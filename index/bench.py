@@ -1,8 +1,10 @@
-"""`prfusion bench index`: add/search throughput and latency of the index layer, flat vs HNSW, one run.
+"""`prfusion bench index`: add/search throughput and latency of the index layer, flat vs IVF vs HNSW.
 
 The FAISS part is benched directly (no SQLite inserts of a million rows): random unit descriptors are
-added to ``IndexFlatL2`` and ``IndexHNSWFlat``, then single queries are timed one at a time (p50, p99)
-and batched (queries/s). Recall@1 of HNSW is measured against exact flat search on two query sets:
+added to ``IndexFlatL2``, the store's IVF (``index/ann.py``: IVF-PQ fast-scan + exact re-rank, built by
+the same code the store uses) and, unless ``--no-hnsw``, ``IndexHNSWFlat``; single queries are timed one
+at a time (p50, p99) and batched (queries/s). Recall@1 of the ANN indexes is measured against exact flat
+search on two query sets:
 
 * ``random``: fresh random unit vectors. In 384 dimensions every database vector is at almost the same
   distance from such a query (nearest ~1.22, typical ~1.41), so this is the worst case for any ANN
@@ -18,6 +20,7 @@ measured single-thread memory copy bandwidth.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import gc
 import json
@@ -44,6 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hnsw-m", type=int, default=32)
     parser.add_argument("--ef-construction", type=int, default=200)
     parser.add_argument("--ef-search", default="16,32,64,128,256,512,1024,2048", help="comma list to sweep")
+    parser.add_argument(
+        "--nprobe", default="auto", help="IVF nprobe values to sweep, comma list; auto = nlist/32,/16,/8,/4"
+    )
+    parser.add_argument("--no-hnsw", action="store_true", help="skip HNSW (its 1M build takes ~50 min here)")
     parser.add_argument("--revisit-noise", type=float, default=0.75, help="noise norm of revisit queries")
     parser.add_argument("--store-max", type=int, default=100_000, help="bench PlaceStore up to N places")
     parser.add_argument("--threads", type=int, default=0, help="FAISS threads for builds (0 = all cores)")
@@ -145,6 +152,10 @@ def bench_faiss(args: argparse.Namespace, places: int, build_threads: int) -> It
     del flat
     gc.collect()
 
+    yield from bench_ivf(args, database, query_sets, truth, common, build_threads)
+    if args.no_hnsw:
+        return
+
     faiss.omp_set_num_threads(build_threads)
     before = rss_mb()
     hnsw = faiss.IndexHNSWFlat(args.dim, args.hnsw_m)
@@ -183,6 +194,65 @@ def bench_faiss(args: argparse.Namespace, places: int, build_threads: int) -> It
                 "threads_single_query": 1,
             }
     del hnsw, database
+    gc.collect()
+
+
+def bench_ivf(
+    args: argparse.Namespace,
+    database: np.ndarray,
+    query_sets: dict[str, np.ndarray],
+    truth: dict[str, np.ndarray],
+    common: dict,
+    build_threads: int,
+) -> Iterator[dict]:
+    """The store's IVF index (trained and searched exactly as PlaceIndex does), over an nprobe sweep."""
+    import faiss
+
+    from index.ann import AnnConfig, PlaceIndex, ivf_factory_string
+
+    places = len(database)
+    config = AnnConfig(flat_max=0, ivf_min_places=min(1_000, places))
+    seqs = np.arange(places, dtype=np.int64)
+    labels = [""] * places
+    faiss.omp_set_num_threads(build_threads)
+    before = rss_mb()
+    started = time.perf_counter()
+    index = PlaceIndex.build(args.dim, config, seqs, database, labels, labels, index_type="ivf")
+    build_s = time.perf_counter() - started
+    memory_mb = rss_mb() - before
+    nlist = index.ivf_nlist
+    if args.nprobe == "auto":
+        sweep = sorted({max(1, nlist // d) for d in (32, 16, 8, 4)})
+    else:
+        sweep = [int(v) for v in args.nprobe.split(",")]
+    for nprobe in sweep:
+        index.config = dataclasses.replace(config, ivf_nprobe=nprobe)
+        for name, queries in query_sets.items():
+            faiss.omp_set_num_threads(build_threads)
+            started = time.perf_counter()
+            found = [hits[0].seq for hits in index.search(queries, 1)]
+            batch_s = time.perf_counter() - started
+            faiss.omp_set_num_threads(1)
+            samples = time_single_queries(functools.partial(index.search, k=args.k), queries)
+            yield {
+                "index": "ivf",
+                **common,
+                "add_per_s": round(places / build_s),
+                "search_ms_p50": percentile_ms(samples, 50),
+                "search_ms_p99": percentile_ms(samples, 99),
+                "search_qps_batched": round(len(queries) / batch_s, 1),
+                "recall_at_1": round(float(np.mean(np.asarray(found) == truth[name])), 4),
+                "memory_mb": round(memory_mb, 1),
+                "queries": name,
+                "ivf": ivf_factory_string(args.dim, nlist),
+                "ivf_nlist": nlist,
+                "ivf_nprobe": min(nprobe, nlist),
+                "ivf_k_factor": config.ivf_k_factor,
+                "default_nprobe": config.nprobe_for(nlist),
+                "build_s": round(build_s, 1),
+                "threads_single_query": 1,
+            }
+    del index
     gc.collect()
 
 
@@ -253,7 +323,9 @@ def main(args: argparse.Namespace) -> int:
         if args.json:
             print(line, flush=True)
         else:
-            extra = f" queries={row['queries']} ef={row['ef_search']}" if "ef_search" in row else ""
+            extra = f" queries={row['queries']}" if "queries" in row else ""
+            extra += f" ef={row['ef_search']}" if "ef_search" in row else ""
+            extra += f" nprobe={row['ivf_nprobe']}/{row['ivf_nlist']}" if "ivf_nprobe" in row else ""
             print(
                 f"{row['index']:>10} N={row['places']:>8}{extra}: add {row['add_per_s']}/s, "
                 f"search p50 {row['search_ms_p50']} ms p99 {row['search_ms_p99']} ms, "

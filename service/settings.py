@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ipaddress
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -47,6 +48,10 @@ class Settings(BaseSettings):
     # preprocesses the next frames; 2 threads measured slower there (docs/BENCHMARKS.md, HTTP). 0: all cores.
     torch_threads: int = Field(1, ge=0)
     faiss_threads: int = Field(1, ge=0)
+
+    # Place index (index/ann.py): exact flat search up to index_flat_max places, then index_ann.
+    index_ann: Literal["ivf", "hnsw", "flat"] = "ivf"
+    index_flat_max: int = Field(50_000, ge=0)
 
     log_level: str = "info"
     demo: bool = False

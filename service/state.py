@@ -53,7 +53,11 @@ def default_store(settings: Settings, embedder: EmbedderLike) -> Any:
     from index.store import PlaceStore
 
     return PlaceStore(
-        settings.data_dir, dim=embedder.descriptor_dim, checkpoint_sha256=embedder.checkpoint_sha256
+        settings.data_dir,
+        dim=embedder.descriptor_dim,
+        checkpoint_sha256=embedder.checkpoint_sha256,
+        ann=settings.index_ann,
+        flat_max=settings.index_flat_max,
     )
 
 

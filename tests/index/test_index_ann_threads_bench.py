@@ -122,6 +122,8 @@ def test_bench_prints_one_json_object_per_line(tmp_path, capsys):
             "20",
             "--ef-search",
             "8,64",
+            "--nprobe",
+            "1,64",
             "--store-max",
             "300",
             "--json",
@@ -133,7 +135,7 @@ def test_bench_prints_one_json_object_per_line(tmp_path, capsys):
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert lines == [json.loads(line) for line in out.read_text().splitlines()]
     kinds = [row["index"] for row in lines]
-    assert kinds == ["memory-bandwidth", "store-flat", "flat"] + ["hnsw"] * 4
+    assert kinds == ["memory-bandwidth", "store-flat", "flat"] + ["ivf"] * 4 + ["hnsw"] * 4
     for row in lines[1:]:
         assert {
             "index",
@@ -157,6 +159,15 @@ def test_bench_prints_one_json_object_per_line(tmp_path, capsys):
     assert all(0.0 <= r["recall_at_1"] <= 1.0 for r in hnsw)
     assert max(r["recall_at_1"] for r in hnsw if r["queries"] == "revisit") == 1.0
     assert lines[2]["bytes_scanned_per_query"] == 300 * 16 * 4
+    ivf = [row for row in lines if row["index"] == "ivf"]
+    assert {(r["queries"], r["ivf_nprobe"]) for r in ivf} == {
+        ("random", 1),
+        ("random", 7),
+        ("revisit", 1),
+        ("revisit", 7),
+    }  # 300 places -> 7 cells (39 training vectors each); nprobe 64 is clamped to all 7
+    assert all(r["ivf"] == "IVF7,PQ8x4fs,RFlat" for r in ivf)
+    assert max(r["recall_at_1"] for r in ivf if r["queries"] == "revisit") == 1.0
 
 
 def test_revisit_queries_are_nearest_to_their_source():
