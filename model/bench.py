@@ -24,7 +24,6 @@ import numpy as np
 from model.config import VARIANTS
 
 PAPER_A100_FPS = {"late-fusion": 95.0, "prfusion": 65.0, "prfusion++": 40.0}
-RECORD_FILE = Path(__file__).resolve().parent.parent / "docs" / "bench" / "model.jsonl"
 
 
 def synthetic_frames(n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -126,7 +125,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", type=Path, help="SynthTown directory to take frames from")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3, help="batches of 16 timed per variant")
-    parser.add_argument("--record", action="store_true", help=f"append the JSON to {RECORD_FILE}")
 
 
 def _default_dataset() -> Path | None:
@@ -160,10 +158,6 @@ def main(args: argparse.Namespace) -> int:
         "results": results,
         "ratios_vs_late_fusion": cost_ratios(results),
     }
-    if args.record:
-        RECORD_FILE.parent.mkdir(parents=True, exist_ok=True)
-        with RECORD_FILE.open("a") as fh:
-            fh.write(json.dumps(report) + "\n")
     if args.json:
         print(json.dumps(report, indent=2))
         return 0

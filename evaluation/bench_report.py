@@ -1,0 +1,350 @@
+"""`prfusion bench report`: regenerate the measured blocks of docs/BENCHMARKS.md from docs/bench/*.jsonl.
+
+BENCHMARKS.md is prose written by people around blocks written by this module. A block is
+
+    <!-- bench:KIND [run=N] -->
+    ...generated markdown...
+    <!-- /bench -->
+
+where KIND names a renderer below (``model``, ``http``, ``index``, ``index-ivf``, ``index-hnsw``) and
+``run`` picks a recorded run of that bench (0 = the first, -1 = the latest, the default). Every figure in
+a block comes from the JSON a ``prfusion bench ... --record`` run appended, so re-running the bench and
+then this command refreshes the document; ``--check`` exits 1 when the document is out of date.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+BENCH_DIR = ROOT / "docs" / "bench"
+DOCUMENT = ROOT / "docs" / "BENCHMARKS.md"
+BLOCK = re.compile(
+    r"(<!-- bench:(?P<kind>[\w-]+)(?: run=(?P<run>-?\d+))? -->\n)(?P<body>.*?)(<!-- /bench -->)", re.S
+)
+PAPER_RATIO = {"prfusion": 65 / 95, "prfusion++": 40 / 95}  # paper's A100 frames/s against MinkLoc++
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--document", type=Path, default=DOCUMENT, help="markdown file with bench blocks")
+    parser.add_argument("--bench-dir", type=Path, default=BENCH_DIR, help="where the .jsonl records are")
+    parser.add_argument("--check", action="store_true", help="exit 1 if the document is out of date")
+
+
+# ---- records -------------------------------------------------------------------------------------
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: run the bench with --record first")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def index_runs(rows: list[dict]) -> list[list[dict]]:
+    """Index rows grouped into runs: a run starts at its memory-bandwidth row (or a new ``run`` stamp)."""
+    runs: list[list[dict]] = []
+    for row in rows:
+        new_stamp = runs and "run" in row and row.get("run") != runs[-1][0].get("run")
+        if not runs or row["index"] == "memory-bandwidth" or new_stamp:
+            runs.append([])
+        runs[-1].append(row)
+    return runs
+
+
+def pick(runs: list, run: int, what: str) -> object:
+    try:
+        return runs[run]
+    except IndexError:
+        raise ValueError(f"{what}: run {run} requested, {len(runs)} recorded") from None
+
+
+def table(header: list[str], rows: list[list[object]], align: str | None = None) -> str:
+    align = align or "|" + "---|" * len(header)
+    lines = ["| " + " | ".join(header) + " |", align]
+    lines += ["| " + " | ".join(str(cell) for cell in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def fmt(value: object, digits: int = 1) -> str:
+    if value is None:
+        return "–"
+    if isinstance(value, float):
+        return f"{value:,.{digits}f}"
+    if isinstance(value, int):
+        return f"{value:,}"
+    return str(value)
+
+
+def recorded(entry: dict) -> str:
+    """ " Command: `...`, recorded T." for a record that carries them ('' for older records)."""
+    parts = []
+    if entry.get("command"):
+        parts.append(f"Command: `{entry['command']}`")
+    if entry.get("recorded_at") or entry.get("date"):
+        parts.append(f"recorded {entry.get('recorded_at') or entry.get('date')}")
+    return (" " + ", ".join(parts) + ".") if parts else ""
+
+
+# ---- renderers -----------------------------------------------------------------------------------
+
+
+def render_model(bench_dir: Path, run: int) -> str:
+    report = pick(read_jsonl(bench_dir / "model.jsonl"), run, "model.jsonl")
+    rows = [
+        [
+            r["variant"],
+            r["descriptor_dim"],
+            f"{r['parameters'] / 1e6:.2f} M" if "parameters" in r else "–",
+            fmt(r["fps_b1"]),
+            fmt(r["fps_b16"]),
+            fmt(r["network_fps_b16"]),
+            fmt(r["preprocess_ms_per_frame"]),
+            fmt(r["peak_rss_mib"], 0),
+        ]
+        for r in report["results"]
+    ]
+    header = ["variant", "dim", "params", "frames/s b1", "frames/s b16", "network-only frames/s b16"]
+    header += ["preprocess ms/frame", "peak RSS MiB"]
+    by_variant = {r["variant"]: r for r in report["results"]}
+    lines = [
+        f"Machine: {report['machine']}, {report['torch_threads']} torch thread(s), 1-minute load average "
+        f"{report['load_average_1m_before']} before / {report['load_average_1m_after']} after; frames: "
+        f"`{report['frames']}`.{recorded(report)}",
+        "",
+        table(header, rows),
+    ]
+    if "late-fusion" in by_variant:
+        base = by_variant["late-fusion"]["fps_b16"]
+        ratios = [
+            f"{name} {by_variant[name]['fps_b16'] / base:.2f} (paper, A100: {paper:.2f})"
+            for name, paper in PAPER_RATIO.items()
+            if name in by_variant
+        ]
+        lines += ["", "Cost against late fusion at batch 16 (frames/s ratio): " + "; ".join(ratios) + "."]
+    if "prfusion++" in by_variant:
+        fps = by_variant["prfusion++"]["fps_b16"]
+        verdict = "met" if fps >= 30 else "missed"
+        lines += ["", f"Target ≥ 30 frames/s for prfusion++ at batch 16: **{verdict}** ({fps:.1f})."]
+    return "\n".join(lines)
+
+
+def render_http(bench_dir: Path, run: int) -> str:
+    report = pick(read_jsonl(bench_dir / "http.jsonl"), run, "http.jsonl")
+    rows, enroll, ratios = [], [], []
+    for r in report["runs"]:
+        setting = f"micro-batch {r['micro_batch']}, {r['torch_threads']} thread(s)"
+        for q in r["queries"]:
+            server = q.get("server_ms", {})
+            split = " / ".join(fmt(server.get(k)) for k in ("decode", "descriptor", "search"))
+            rows.append(
+                [
+                    r["micro_batch"],
+                    r["torch_threads"],
+                    q["clients"],
+                    fmt(q["p50_ms"]),
+                    fmt(q["p99_ms"]),
+                    fmt(q["throughput_qps"], 2),
+                    fmt(q["frames_per_forward"], 2),
+                    fmt(q.get("server_cpu_ms_per_query")),
+                    split,
+                ]
+            )
+        enroll.append(f"{setting}: {r['batch_enroll']['frames_per_s']:.2f}")
+        ratios.append(f"{setting}: {r['throughput_ratio_16_vs_1']:.2f}")
+    header = ["micro-batch", "torch threads", "clients", "p50 ms", "p99 ms", "queries/s"]
+    header += ["frames per forward pass", "server CPU ms / query", "server ms decode / descriptor / search"]
+    lines = [
+        f"Machine: {report['machine']}, 1-minute load average {report.get('load_average_1m')}; model "
+        f"`{report['model']}` (checkpoint {report.get('checkpoint_sha256', '?')}…), index "
+        f"{report.get('index')}, {report.get('points_per_frame')} LiDAR points per frame."
+        f"{recorded(report)}",
+        "",
+        table(header, rows),
+        "",
+        "Batch enrollment, frames/s: " + "; ".join(enroll) + ".",
+        "",
+        "Throughput at 16 clients ÷ 1 client: " + "; ".join(ratios) + ".",
+    ]
+    default = _default_run(report)
+    if default is not None:
+        p50 = next(q["p50_ms"] for q in default["queries"] if q["clients"] == 1)
+        ratio = default["throughput_ratio_16_vs_1"]
+        lines += [
+            "",
+            f"Default server (micro-batch {default['micro_batch']}, {default['torch_threads']} torch "
+            f"thread(s)): single-client p50 {p50:.1f} ms (aim ≤ 60: **{'met' if p50 <= 60 else 'missed'}**), "
+            f"16 ÷ 1 client throughput {ratio:.2f} (aim ≥ 2: **{'met' if ratio >= 2 else 'missed'}**).",
+        ]
+    return "\n".join(lines)
+
+
+def _default_run(report: dict) -> dict | None:
+    """The run measured with the service's default micro-batch size and torch threads, if any."""
+    from service.settings import Settings
+
+    fields = Settings.model_fields
+    wanted = (fields["micro_batch_size"].default, fields["torch_threads"].default)
+    return next((r for r in report["runs"] if (r["micro_batch"], r["torch_threads"]) == wanted), None)
+
+
+def _index_run(bench_dir: Path, run: int) -> list[dict]:
+    return pick(index_runs(read_jsonl(bench_dir / "index.jsonl")), run, "index.jsonl")
+
+
+def render_index(bench_dir: Path, run: int) -> str:
+    """Bandwidth, the store and flat rows, and each ANN's fastest setting with revisit recall ≥ 0.98."""
+    rows_in = _index_run(bench_dir, run)
+    lines = []
+    for row in rows_in:
+        if row["index"] == "memory-bandwidth":
+            lines.append(
+                f"Memory copy bandwidth, 1 thread (read + write): {row['copy_gb_per_s_1thread']} GB/s. "
+                f"Machine: {row['machine']}.{recorded(row)}"
+            )
+    out = []
+    for row in rows_in:
+        if row["index"] == "store-flat":
+            out.append(_summary_row(row, "PlaceStore (SQLite WAL FULL + flat), batches of 64", "exact"))
+        elif row["index"] == "flat":
+            out.append(_summary_row(row, "FAISS flat", "exact"))
+    for kind, param in (("ivf", "ivf_nprobe"), ("hnsw", "ef_search")):
+        for places in sorted({r["places"] for r in rows_in if r["index"] == kind}):
+            revisit = [
+                r for r in rows_in if (r["index"], r["places"], r.get("queries")) == (kind, places, "revisit")
+            ]
+            good = [r for r in revisit if r["recall_at_1"] >= 0.98]
+            best = min(good, key=_p50) if good else max(revisit, key=lambda r: r["recall_at_1"])
+            if kind == "ivf":
+                name, setting = "IVF-PQ fast-scan + re-rank", f"nprobe {best[param]}/{best['ivf_nlist']}"
+            else:
+                name, setting = f"HNSW M={best['hnsw_m']}", f"efSearch {best[param]}"
+            out.append(_summary_row(best, name, setting))
+    out.sort(key=lambda r: int(r[0].replace(",", "")))
+    header = ["places", "layer", "setting", "add/s", "single query p50 ms", "p99 ms", "scan GB/s"]
+    header += ["revisit recall@1", "memory MB"]
+    lines += ["", table(header, out, "|---:|---|---|---:|---:|---:|---:|---:|---:|")]
+    for r in (r for r in rows_in if r["index"] == "store-flat"):
+        lines += [
+            "",
+            f"PlaceStore {r['places']:,}: snapshot {r['snapshot_s']} s ({r['snapshot_bytes']:,} bytes), "
+            f"reopen from snapshot {r['reopen_from_snapshot_s']} s, "
+            f"section search p50 {r['section_search_ms_p50']} ms.",
+        ]
+    ivf_1m = [
+        r for r in rows_in if r["index"] == "ivf" and r["places"] >= 1_000_000 and r["queries"] == "revisit"
+    ]
+    default = [r for r in ivf_1m if r["ivf_nprobe"] == r.get("default_nprobe")]
+    if default:
+        r = default[0]
+        met = r["search_ms_p50"] <= 2 and r["recall_at_1"] >= 0.98
+        lines += [
+            "",
+            f"Target at {r['places']:,} places, ANN single query p50 ≤ 2 ms with recall@1 ≥ 0.98 (revisit "
+            f"queries): **{'met' if met else 'missed'}** by the store default (nprobe {r['ivf_nprobe']} of "
+            f"{r['ivf_nlist']} cells): {r['search_ms_p50']:.3f} ms, recall@1 {r['recall_at_1']}.",
+        ]
+    return "\n".join(lines)
+
+
+def _p50(row: dict) -> float:
+    return row["search_ms_p50"]
+
+
+def _summary_row(row: dict, layer: str, setting: str) -> list[str]:
+    recall = "1.0" if row["index"] in ("flat", "store-flat") else fmt(row["recall_at_1"], 3)
+    return [
+        fmt(row["places"]),
+        layer,
+        setting,
+        fmt(row["add_per_s"]),
+        fmt(row["search_ms_p50"], 3),
+        fmt(row["search_ms_p99"], 3),
+        fmt(row.get("scan_gb_per_s"), 2),
+        recall,
+        fmt(row.get("memory_mb")),
+    ]
+
+
+def _sweep(bench_dir: Path, run: int, kind: str, param: str, build: Callable[[dict], str]) -> str:
+    rows_in = [r for r in _index_run(bench_dir, run) if r["index"] == kind]
+    if not rows_in:
+        return f"(no {kind} rows in index.jsonl run {run})"
+    rows = []
+    keys = sorted({(r["places"], r[param]) for r in rows_in})
+    for places, value in keys:
+        pair = {r["queries"]: r for r in rows_in if r["places"] == places and r[param] == value}
+        first = next(iter(pair.values()))
+        cells = [fmt(places), build(first), fmt(first["memory_mb"]), value]
+        for name in ("random", "revisit"):
+            r = pair.get(name)
+            cells += (
+                [fmt(r["recall_at_1"], 3), fmt(r["search_ms_p50"], 3), fmt(r["search_ms_p99"], 3)]
+                if r
+                else ["–"] * 3
+            )
+        rows.append(cells)
+    header = [
+        "places",
+        "index (build s)",
+        "memory MB",
+        {"ivf_nprobe": "nprobe", "ef_search": "efSearch"}[param],
+    ]
+    header += ["random: recall@1", "random: p50 ms", "random: p99 ms"]
+    header += ["revisit: recall@1", "revisit: p50 ms", "revisit: p99 ms"]
+    return table(header, rows, "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+
+
+def render_index_ivf(bench_dir: Path, run: int) -> str:
+    return _sweep(bench_dir, run, "ivf", "ivf_nprobe", lambda r: f"{r['ivf']} ({r['build_s']})")
+
+
+def render_index_hnsw(bench_dir: Path, run: int) -> str:
+    return _sweep(
+        bench_dir,
+        run,
+        "hnsw",
+        "ef_search",
+        lambda r: f"M={r['hnsw_m']}, efC={r['ef_construction']} ({r['build_s']})",
+    )
+
+
+RENDERERS: dict[str, Callable[[Path, int], str]] = {
+    "model": render_model,
+    "http": render_http,
+    "index": render_index,
+    "index-ivf": render_index_ivf,
+    "index-hnsw": render_index_hnsw,
+}
+
+
+def regenerate(text: str, bench_dir: Path) -> str:
+    def replace(match: re.Match) -> str:
+        kind = match["kind"]
+        if kind not in RENDERERS:
+            raise ValueError(f"unknown bench block {kind!r}; known: {', '.join(RENDERERS)}")
+        body = RENDERERS[kind](bench_dir, int(match["run"] or -1))
+        return f"{match.group(1)}{body}\n{match.group(5)}"
+
+    return BLOCK.sub(replace, text)
+
+
+def main(args: argparse.Namespace) -> int:
+    text = args.document.read_text()
+    blocks = len(BLOCK.findall(text))
+    new = regenerate(text, args.bench_dir)
+    if args.check:
+        if new != text:
+            print(f"{args.document} is out of date: run `prfusion bench report`", file=sys.stderr)
+            return 1
+        print(f"{args.document}: {blocks} bench blocks up to date", file=sys.stderr)
+        return 0
+    args.document.write_text(new)
+    print(
+        f"bench report: {blocks} blocks of {args.document} regenerated from {args.bench_dir}", file=sys.stderr
+    )
+    return 0
