@@ -80,6 +80,10 @@ def fmt(value: object, digits: int = 1) -> str:
     return str(value)
 
 
+def verdict(met: bool) -> str:
+    return "met" if met else "missed"
+
+
 def recorded(entry: dict) -> str:
     """ " Command: `...`, recorded T." for a record that carries them ('' for older records)."""
     parts = []
@@ -137,7 +141,9 @@ def render_http(bench_dir: Path, run: int) -> str:
     report = pick(read_jsonl(bench_dir / "http.jsonl"), run, "http.jsonl")
     rows, enroll, ratios = [], [], []
     for r in report["runs"]:
-        setting = f"micro-batch {r['micro_batch']}, {r['torch_threads']} thread(s)"
+        setting = (
+            f"micro-batch {r['micro_batch']}, {r['torch_threads']} thread(s), {r.get('workers', 1)} worker(s)"
+        )
         for q in r["queries"]:
             server = q.get("server_ms", {})
             split = " / ".join(fmt(server.get(k)) for k in ("decode", "descriptor", "search"))
@@ -145,6 +151,7 @@ def render_http(bench_dir: Path, run: int) -> str:
                 [
                     r["micro_batch"],
                     r["torch_threads"],
+                    r.get("workers", 1),
                     q["clients"],
                     fmt(q["p50_ms"]),
                     fmt(q["p99_ms"]),
@@ -156,7 +163,7 @@ def render_http(bench_dir: Path, run: int) -> str:
             )
         enroll.append(f"{setting}: {r['batch_enroll']['frames_per_s']:.2f}")
         ratios.append(f"{setting}: {r['throughput_ratio_16_vs_1']:.2f}")
-    header = ["micro-batch", "torch threads", "clients", "p50 ms", "p99 ms", "queries/s"]
+    header = ["micro-batch", "torch threads", "workers", "clients", "p50 ms", "p99 ms", "queries/s"]
     header += ["frames per forward pass", "server CPU ms / query", "server ms decode / descriptor / search"]
     lines = [
         f"Machine: {report['machine']}, 1-minute load average {report.get('load_average_1m')}; model "
@@ -174,11 +181,15 @@ def render_http(bench_dir: Path, run: int) -> str:
     if default is not None:
         p50 = next(q["p50_ms"] for q in default["queries"] if q["clients"] == 1)
         ratio = default["throughput_ratio_16_vs_1"]
+        setting = (
+            f"micro-batch {default['micro_batch']}, {default['torch_threads']} torch thread(s), "
+            f"{default.get('workers', 1)} worker(s)"
+        )
         lines += [
             "",
-            f"Default server (micro-batch {default['micro_batch']}, {default['torch_threads']} torch "
-            f"thread(s)): single-client p50 {p50:.1f} ms (aim ≤ 60: **{'met' if p50 <= 60 else 'missed'}**), "
-            f"16 ÷ 1 client throughput {ratio:.2f} (aim ≥ 2: **{'met' if ratio >= 2 else 'missed'}**).",
+            f"Default server ({setting}): single-client p50 {p50:.1f} ms "
+            f"(aim ≤ 60: **{verdict(p50 <= 60)}**), "
+            f"16 ÷ 1 client throughput {ratio:.2f} (aim ≥ 2: **{verdict(ratio >= 2)}**).",
         ]
     return "\n".join(lines)
 
@@ -188,8 +199,11 @@ def _default_run(report: dict) -> dict | None:
     from service.settings import Settings
 
     fields = Settings.model_fields
-    wanted = (fields["micro_batch_size"].default, fields["torch_threads"].default)
-    return next((r for r in report["runs"] if (r["micro_batch"], r["torch_threads"]) == wanted), None)
+    wanted = (fields["micro_batch_size"].default, fields["torch_threads"].default, fields["workers"].default)
+    return next(
+        (r for r in report["runs"] if (r["micro_batch"], r["torch_threads"], r.get("workers", 1)) == wanted),
+        None,
+    )
 
 
 def _index_run(bench_dir: Path, run: int) -> list[dict]:

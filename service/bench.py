@@ -50,6 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="1",
         help="server torch thread counts to compare, comma separated, e.g. 1,2",
     )
+    parser.add_argument(
+        "--workers",
+        default="1",
+        help="server inference worker threads to compare (PRFUSION_WORKERS), comma separated, e.g. 1,2",
+    )
 
 
 def _free_port() -> int:
@@ -83,7 +88,9 @@ def _synthtown_payloads(seed: int, frames: int) -> tuple[list[FramePayload], lis
 class Server:
     """`prfusion serve` in a child process on a free loopback port with throwaway keys and data."""
 
-    def __init__(self, checkpoint: Path | None, data_dir: Path, micro_batch: int, torch_threads: int) -> None:
+    def __init__(
+        self, checkpoint: Path | None, data_dir: Path, micro_batch: int, torch_threads: int, workers: int = 1
+    ) -> None:
         self.port = _free_port()
         self.token = secrets.token_urlsafe(16)
         env = {
@@ -92,6 +99,7 @@ class Server:
             "PRFUSION_LOG_LEVEL": "warning",
             "PRFUSION_MICRO_BATCH_SIZE": str(micro_batch),
             "PRFUSION_TORCH_THREADS": str(torch_threads),
+            "PRFUSION_WORKERS": str(workers),
         }
         command = [sys.executable, str(REPO_ROOT / "prfusion_cli.py"), "serve", "--port", str(self.port)]
         command += ["--data-dir", str(data_dir)]
@@ -206,7 +214,9 @@ def run(args: argparse.Namespace) -> dict:
     turn, so a change in the machine's load hits the settings being compared alike."""
     levels = [int(c) for c in args.clients.split(",") if c.strip()]
     variants = [
-        (int(size), int(threads))
+        (int(size), int(threads), int(workers))
+        for workers in args.workers.split(",")
+        if workers.strip()
         for threads in args.torch_threads.split(",")
         if threads.strip()
         for size in args.micro_batch.split(",")
@@ -214,17 +224,23 @@ def run(args: argparse.Namespace) -> dict:
     ]
     db_frames, metas, query_frames = _synthtown_payloads(args.seed, args.frames)
     with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as root:
-        servers = [Server(args.checkpoint, Path(root) / f"mb{b}-t{t}", b, t) for b, t in variants]
+        servers = [Server(args.checkpoint, Path(root) / f"mb{b}-t{t}-w{w}", b, t, w) for b, t, w in variants]
         try:
             runs = []
-            for (size, threads), server in zip(variants, servers, strict=True):
+            for (size, threads, workers), server in zip(variants, servers, strict=True):
                 with PRFusionClient(server.url, server.token, timeout=300) as client:
                     client.wait_ready(timeout=300)
                     info = client.info()
                     enroll = measure_enroll(client, db_frames, metas, args.batch)
                 measure_queries(server.url, server.token, query_frames[:2], 1, 2)  # warm-up
                 runs.append(
-                    {"micro_batch": size, "torch_threads": threads, "batch_enroll": enroll, "queries": []}
+                    {
+                        "micro_batch": size,
+                        "torch_threads": threads,
+                        "workers": workers,
+                        "batch_enroll": enroll,
+                        "queries": [],
+                    }
                 )
             for clients in tqdm(levels, desc="query levels", file=sys.stderr):
                 for result, server in zip(runs, servers, strict=True):
@@ -271,7 +287,8 @@ def main(args: argparse.Namespace) -> int:
     for result in report["runs"]:
         enroll = result["batch_enroll"]
         print(
-            f"micro-batch {result['micro_batch']}, torch threads {result['torch_threads']}: "
+            f"micro-batch {result['micro_batch']}, torch threads {result['torch_threads']}, "
+            f"workers {result['workers']}: "
             f"batch enroll {enroll['frames']} frames in batches of "
             f"{enroll['batch']}: {enroll['frames_per_s']} frames/s"
         )
