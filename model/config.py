@@ -64,6 +64,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
     # False: f_GFM is broadcast-added as in the paper. True: added through learnable scalar gates
     # initialised at 0, so training starts from the per-modality features (an experiment, not a variant).
     "gfm_gate": False,
+    # How F ⊕ f_GFM enters the per-modality MLP. "add": F' = MLP(F + f_GFM) with the residual MLP, so
+    # f_GFM also rides the skip path and is added raw to every token (and so to the GeM pools).
+    # "context": F' = F + MLP_delta(F + f_GFM): the global context reaches the tokens only through the MLP.
+    "gfm_merge": "add",
     "lfm_window": [1, 1],
     "diffusion": {"k": 25, "solver": "rk4", "steps": 1, "key_dim": 32},
 }
@@ -71,6 +75,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
 _HEADS = ("fusion", "late", "image", "points")
 _METRICS = ("ode", "direct", "ones")
 _ACTIVATIONS = ("relu", "identity")
+_GFM_MERGES = ("add", "context")
 _FIXED_STEP_SOLVERS = ("euler", "midpoint", "rk4", "explicit_adams", "implicit_adams")
 
 
@@ -125,6 +130,8 @@ def validate_config(config: dict) -> None:
                 f"{where}.solver {solver!r} is not a fixed-step torchdiffeq solver ({_FIXED_STEP_SOLVERS}); "
                 "adaptive solvers have unbounded inference cost"
             )
+    if config.get("gfm_merge", "add") not in _GFM_MERGES:  # older checkpoints lack the key
+        raise ValueError(f"gfm_merge must be one of {_GFM_MERGES}, got {config.get('gfm_merge')!r}")
     if config["channels"] % att["heads"]:
         raise ValueError(f"channels {config['channels']} must be divisible by heads {att['heads']}")
     pre = config["preprocess"]

@@ -30,9 +30,16 @@ class GlobalFusion(nn.Module):
     summary f_GFM is broadcast-added to F2D and F3D, which then pass per-modality MLPs."""
 
     def __init__(
-        self, channels: int, attention_cfg: dict, tokens_2d: int, tokens_3d: int, gate: bool = False
+        self,
+        channels: int,
+        attention_cfg: dict,
+        tokens_2d: int,
+        tokens_3d: int,
+        gate: bool = False,
+        merge: str = "add",
     ):
         super().__init__()
+        self.merge = merge  # config "gfm_merge" (model/config.py)
         # Optional zero-initialised gates on the broadcast add (config "gfm_gate"); None = the paper's add.
         self.gate_2d = nn.Parameter(torch.zeros(1)) if gate else None
         self.gate_3d = nn.Parameter(torch.zeros(1)) if gate else None
@@ -69,9 +76,13 @@ class GlobalFusion(nn.Module):
         f_gfm = self.gem(fused)
         bias_2d = f_gfm if self.gate_2d is None else self.gate_2d * f_gfm
         bias_3d = f_gfm if self.gate_3d is None else self.gate_3d * f_gfm
-        f2d = self.mlp_2d(f2d + bias_2d[:, None, :])
-        f3d = self.mlp_3d(f3d + bias_3d[:, None, :]) * mask3d.unsqueeze(-1)
-        return f2d, f3d, f_gfm
+        if self.merge == "add":
+            f2d = self.mlp_2d(f2d + bias_2d[:, None, :])
+            f3d = self.mlp_3d(f3d + bias_3d[:, None, :])
+        else:
+            f2d = f2d + self.mlp_2d.delta(f2d + bias_2d[:, None, :])
+            f3d = f3d + self.mlp_3d.delta(f3d + bias_3d[:, None, :])
+        return f2d, f3d * mask3d.unsqueeze(-1), f_gfm
 
 
 class LocalFusion(nn.Module):

@@ -54,8 +54,12 @@ class MLP(nn.Module):
         self.fc1 = nn.Linear(channels, hidden)
         self.fc2 = nn.Linear(hidden, channels)
 
+    def delta(self, x: torch.Tensor) -> torch.Tensor:
+        """The residual branch alone: W2 relu(W1 LN(x))."""
+        return self.fc2(torch.relu(self.fc1(self.norm(x))))
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x + self.fc2(torch.relu(self.fc1(self.norm(x))))
+        return x + self.delta(x)
 
 
 class _MetricDynamics(nn.Module):

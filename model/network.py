@@ -47,8 +47,9 @@ class PlaceNet(nn.Module):
         if self.head == "fusion":
             att = config["attention"]
             if config["gfm"]:
-                gate = config.get("gfm_gate", False)  # checkpoints saved before the key existed lack it
-                gfm_args = (c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"], gate)
+                # checkpoints saved before these keys existed lack them
+                gate, merge = config.get("gfm_gate", False), config.get("gfm_merge", "add")
+                gfm_args = (c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"], gate, merge)
                 self.gfm_in = GlobalFusion(*gfm_args)
                 self.gfm_out = GlobalFusion(*gfm_args)
             if config["lfm"]:

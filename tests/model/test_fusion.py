@@ -53,6 +53,23 @@ def test_gfm_is_deterministic_in_eval_and_random_in_training():
     assert len(outs) > 1
 
 
+def test_gfm_merge_add_puts_f_gfm_on_the_skip_path_and_context_does_not():
+    torch.manual_seed(0)
+    f2d, f3d = torch.randn(1, 40, 16), torch.randn(1, 50, 16)
+    mask = torch.ones(1, 50, dtype=torch.bool)
+    for merge in ("add", "context"):
+        gfm = GlobalFusion(16, ATT, 4, 4, merge=merge).eval()
+        for mlp in (gfm.mlp_2d, gfm.mlp_3d):  # silence the MLP branch: only the skip path remains
+            torch.nn.init.zeros_(mlp.fc2.weight)
+            torch.nn.init.zeros_(mlp.fc2.bias)
+        out2, out3, f_gfm = gfm(f2d, f3d, mask)
+        if merge == "add":  # F' = F + f_GFM: the global vector is added raw to every token
+            assert torch.allclose(out2, f2d + f_gfm[:, None]) and torch.allclose(out3, f3d + f_gfm[:, None])
+        else:  # F' = F: context reaches tokens only through the (here silent) MLP
+            assert torch.equal(out2, f2d) and torch.equal(out3, f3d)
+        assert f_gfm.abs().sum() > 0
+
+
 def _lfm_inputs():
     torch.manual_seed(0)
     rows, cols = 3, 4
