@@ -139,13 +139,16 @@ class PRFusionClient:
         return self._json("GET", "/readyz")
 
     def wait_ready(self, timeout: float = 120.0, interval: float = 0.2) -> dict[str, Any]:
-        """Poll /readyz until 200; raises TimeoutError with the last problem detail otherwise."""
+        """Poll /readyz until 200; raises TimeoutError with the last problem detail otherwise, and
+        RuntimeError at once if the server says its model or index failed to load."""
         deadline = time.monotonic() + timeout
         last = "no answer"
         while time.monotonic() < deadline:
             try:
                 return self.readyz()
             except APIError as err:
+                if str(err.problem.get("type", "")).endswith("load-failed"):
+                    raise RuntimeError(f"service at {self.http.base_url} cannot start: {err.detail}") from err
                 last = err.detail
             except httpx.TransportError as err:
                 last = f"{type(err).__name__}: {err}"

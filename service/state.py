@@ -163,11 +163,20 @@ class ServiceState:
     # -- access for routes ------------------------------------------------------------------------
 
     def require_ready(self) -> None:
-        if not self.ready.is_set():
-            why = f" (failed: {self.load_error})" if self.load_error else "; retry shortly"
+        if self.ready.is_set():
+            return
+        if self.load_error:  # permanent: waiting will not help, so say so and do not invite retries
             raise Problem(
-                503, "not-ready", f"the model and index are still loading{why}", headers={"Retry-After": "2"}
+                503,
+                "load-failed",
+                f"loading the model or index failed: {self.load_error}; fix it and restart",
             )
+        raise Problem(
+            503,
+            "not-ready",
+            "the model and index are still loading; retry shortly",
+            headers={"Retry-After": "2"},
+        )
 
     async def in_store(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
         """Run ``fn`` on the store thread without blocking the event loop."""

@@ -197,6 +197,41 @@ def test_not_ready_is_503(tmp_path):
     assert ready.json()["type"].endswith("not-ready")
 
 
+def test_failed_load_is_a_permanent_503_and_the_client_stops_waiting(tmp_path):
+    from service.app import create_app
+    from service.client import PRFusionClient
+
+    def broken_embedder(settings):
+        raise ValueError("checkpoint.pt: weights do not match its config")
+
+    app = create_app(Settings(data_dir=tmp_path), embedder_factory=broken_embedder)
+    app.state.service.start_loading()
+    app.state.service._loader.join(timeout=30)
+
+    async def fetch():
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://service") as client:
+            return await client.get("/readyz")
+
+    ready = asyncio.run(fetch())
+    problem = ready.json()
+    assert ready.status_code == 503 and problem["type"].endswith("load-failed")
+    assert "weights do not match" in problem["detail"] and "Retry-After" not in ready.headers
+    calls = []
+
+    def answer(request):
+        calls.append(request.url.path)
+        return httpx.Response(503, json=problem, headers={"content-type": "application/problem+json"})
+
+    client = PRFusionClient("http://service", "t", transport=httpx.MockTransport(answer))
+    with (
+        client,
+        pytest.raises(RuntimeError, match="cannot start: loading the model or index failed: ValueError"),
+    ):
+        client.wait_ready(timeout=30)
+    assert calls == ["/readyz"]  # gave up at the first answer instead of polling for 30 s
+
+
 def test_json_log_lines_carry_the_request_id():
     import json
     import logging
