@@ -23,6 +23,7 @@ ABLATION_VARIANTS = (
     "prfusion++-vanilla-attn",
     "prfusion++-metric-no-ode",
     "prfusion++-no-activation",
+    "prfusion++-gfm-add",
 )
 VARIANTS = MAIN_VARIANTS + ABLATION_VARIANTS
 
@@ -64,10 +65,14 @@ DEFAULT_CONFIG: dict[str, Any] = {
     # False: f_GFM is broadcast-added as in the paper. True: added through learnable scalar gates
     # initialised at 0, so training starts from the per-modality features (an experiment, not a variant).
     "gfm_gate": False,
-    # How F ⊕ f_GFM enters the per-modality MLP. "add": F' = MLP(F + f_GFM) with the residual MLP, so
-    # f_GFM also rides the skip path and is added raw to every token (and so to the GeM pools).
-    # "context": F' = F + MLP_delta(F + f_GFM): the global context reaches the tokens only through the MLP.
-    "gfm_merge": "add",
+    # How F ⊕ f_GFM enters the per-modality MLP (paper eq. mlp2d/mlp3d). "context": F' = F + MLP_delta(F +
+    # f_GFM), the global context reaches the tokens only through the MLP branch. "add": F' = MLP(F + f_GFM)
+    # with the residual MLP, so f_GFM also rides the skip path and is added raw to every token and hence to
+    # the GeM pools; at equal budget it cost 14 AR@1 points here (docs/MODEL.md), so "context" is the
+    # default and "add" the ablation `prfusion++-gfm-add`. Checkpoints without the key were trained "add".
+    "gfm_merge": "context",
+    # True: the descriptor is f_GFM || GeM(F2D) || GeM(F3D) as in the paper; False drops f_GFM (experiment).
+    "descriptor_gfm": True,
     "lfm_window": [1, 1],
     "diffusion": {"k": 25, "solver": "rk4", "steps": 1, "key_dim": 32},
 }

@@ -26,7 +26,7 @@ def descriptor_dim(config: dict) -> int:
         return c
     if head == "late":
         return 2 * c
-    return 3 * c if config["gfm"] else 2 * c
+    return 3 * c if config["gfm"] and config.get("descriptor_gfm", True) else 2 * c
 
 
 class PlaceNet(nn.Module):
@@ -73,7 +73,8 @@ class PlaceNet(nn.Module):
                 f2d = self.ndm(f2d)
             if self.gfm_out is not None:
                 f2d, f3d, f_gfm = self.gfm_out(f2d, f3d, mask)
-                parts.append(f_gfm)
+                if self.config.get("descriptor_gfm", True):
+                    parts.append(f_gfm)
         if f2d is not None:
             parts.append(self.gem_2d(f2d))
         if f3d is not None:

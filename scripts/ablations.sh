@@ -2,7 +2,8 @@
 # The ablation table of docs/RESULTS.md: trains the full prfusion++ and each paper ablation with the same small
 # budget (1 epoch x 60 steps, 960 training frames each) on the SynthTown training towns, then scores every one
 # through the HTTP API on the held-out towns with scripts/results.sh.
-#   usage: scripts/ablations.sh [OUT_DIR=var/results] ; env CKPT_DIR (var/ablations), EPOCHS (1), STEPS (60)
+#   usage: scripts/ablations.sh [OUT_DIR=var/results] ; env CKPT_DIR (var/ablations), EPOCHS (1), STEPS (60),
+#          KEEP_REPORTS=1 (see scripts/results.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-var/results}
@@ -10,7 +11,7 @@ CKPT_DIR=${CKPT_DIR:-var/ablations}
 EPOCHS=${EPOCHS:-1}
 STEPS=${STEPS:-60}
 PY=${PY:-.venv/bin/python}
-VARIANTS="prfusion++ prfusion++-no-gfm prfusion++-no-ndm prfusion++-no-lfm prfusion++-vanilla-attn prfusion++-metric-no-ode prfusion++-no-activation"
+VARIANTS="prfusion++ prfusion++-no-gfm prfusion++-no-ndm prfusion++-no-lfm prfusion++-vanilla-attn prfusion++-metric-no-ode prfusion++-no-activation prfusion++-gfm-add"
 mkdir -p "$CKPT_DIR" var/log
 for variant in $VARIANTS; do
   [ -f "$CKPT_DIR/$variant.pt" ] && continue

@@ -4,7 +4,8 @@
 # and writes one comparison table per town.
 #   usage: scripts/results.sh [OUT_DIR=var/results]
 #   env: VARIANTS ("image-gem points late-fusion prfusion prfusion++"), CHECKPOINTS (model/checkpoints),
-#        TOWNS ("3001 3002"), TAG (prefix of report names), PORT
+#        TOWNS ("3001 3002"), TAG (prefix of report names), PORT, KEEP_REPORTS=1 (skip a variant whose
+#        reports already exist for every town, e.g. to finish an interrupted run)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-var/results}
@@ -20,6 +21,11 @@ for seed in $TOWNS; do
   [ -f "$OUT/town-$seed/manifest.json" ] || $PY prfusion_cli.py synth --seed "$seed" --out "$OUT/town-$seed" --frames 120 --quiet
 done
 for variant in $VARIANTS; do
+  if [ "${KEEP_REPORTS:-0}" = 1 ]; then
+    done_all=1
+    for seed in $TOWNS; do [ -f "$OUT/report-$TAG$variant-$seed/report.json" ] || done_all=0; done
+    [ "$done_all" = 1 ] && continue
+  fi
   rm -rf "$OUT/var-$TAG$variant"
   PRFUSION_API_KEYS="operator:$TOKEN" $PY prfusion_cli.py serve --port "$PORT" --data-dir "$OUT/var-$TAG$variant" \
     --checkpoint "$CHECKPOINTS/$variant.pt" > "$OUT/serve-$TAG$variant.log" 2>&1 &
