@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import OPERATOR_TOKEN, READER_TOKEN, write_tiny_dataset
+from evaluation_testdata import OPERATOR_TOKEN, READER_TOKEN, write_tiny_dataset
 
 import prfusion_cli
 from evaluation.harness import (
