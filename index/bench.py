@@ -2,9 +2,9 @@
 
 The FAISS part is benched directly (no SQLite inserts of a million rows): random unit descriptors are
 added to ``IndexFlatL2``, the store's IVF (``index/ann.py``: IVF-PQ fast-scan + exact re-rank, built by
-the same code the store uses) and, unless ``--no-hnsw``, ``IndexHNSWFlat``; single queries are timed one
-at a time (p50, p99) and batched (queries/s). Recall@1 of the ANN indexes is measured against exact flat
-search on two query sets:
+the same code the store uses) and, up to ``--hnsw-max`` places, ``IndexHNSWFlat``; single queries are
+timed one at a time (p50, p99) and batched (queries/s). Recall@1 of the ANN indexes is measured against
+exact flat search on two query sets:
 
 * ``random``: fresh random unit vectors. In 384 dimensions every database vector is at almost the same
   distance from such a query (nearest ~1.22, typical ~1.41), so this is the worst case for any ANN
@@ -50,7 +50,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--nprobe", default="auto", help="IVF nprobe values to sweep, comma list; auto = nlist/32,/16,/8,/4"
     )
-    parser.add_argument("--no-hnsw", action="store_true", help="skip HNSW (its 1M build takes ~50 min here)")
+    parser.add_argument(
+        "--hnsw-max",
+        type=int,
+        default=1_000_000,
+        help="bench HNSW only up to N places (1M builds ~50 min here)",
+    )
     parser.add_argument("--revisit-noise", type=float, default=0.75, help="noise norm of revisit queries")
     parser.add_argument("--store-max", type=int, default=100_000, help="bench PlaceStore up to N places")
     parser.add_argument("--threads", type=int, default=0, help="FAISS threads for builds (0 = all cores)")
@@ -153,7 +158,7 @@ def bench_faiss(args: argparse.Namespace, places: int, build_threads: int) -> It
     gc.collect()
 
     yield from bench_ivf(args, database, query_sets, truth, common, build_threads)
-    if args.no_hnsw:
+    if places > args.hnsw_max:
         return
 
     faiss.omp_set_num_threads(build_threads)
