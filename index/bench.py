@@ -112,6 +112,30 @@ def copy_bandwidth_gbs(megabytes: int = 512) -> float:
     return round(2 * src.nbytes / best / 1e9, 2)
 
 
+def measure_ann(
+    top1: Callable[[np.ndarray], np.ndarray],
+    search_k: Callable[[np.ndarray], object],
+    queries: np.ndarray,
+    truth: np.ndarray,
+    build_threads: int,
+) -> dict:
+    """Recall@1 and batched queries/s (all threads), then single-query latency (one FAISS thread)."""
+    import faiss
+
+    faiss.omp_set_num_threads(build_threads)
+    started = time.perf_counter()
+    found = top1(queries)
+    batch_s = time.perf_counter() - started
+    faiss.omp_set_num_threads(1)
+    samples = time_single_queries(search_k, queries)
+    return {
+        "search_ms_p50": percentile_ms(samples, 50),
+        "search_ms_p99": percentile_ms(samples, 99),
+        "search_qps_batched": round(len(queries) / batch_s, 1),
+        "recall_at_1": round(float(np.mean(found == truth)), 4),
+    }
+
+
 def bench_faiss(args: argparse.Namespace, places: int, build_threads: int) -> Iterator[dict]:
     """Flat and HNSW at one size; yields the JSON rows."""
     import faiss
@@ -175,20 +199,18 @@ def bench_faiss(args: argparse.Namespace, places: int, build_threads: int) -> It
     for ef in [int(v) for v in args.ef_search.split(",")]:
         hnsw.hnsw.efSearch = max(ef, args.k)
         for name, queries in query_sets.items():
-            faiss.omp_set_num_threads(build_threads)
-            started = time.perf_counter()
-            _, found = hnsw.search(queries, 1)
-            batch_s = time.perf_counter() - started
-            faiss.omp_set_num_threads(1)
-            samples = time_single_queries(functools.partial(hnsw.search, k=args.k), queries)
+            measured = measure_ann(
+                lambda q, h=hnsw: h.search(q, 1)[1][:, 0],
+                functools.partial(hnsw.search, k=args.k),
+                queries,
+                truth[name],
+                build_threads,
+            )
             yield {
                 "index": "hnsw",
                 **common,
                 "add_per_s": round(places / hnsw_add_s),
-                "search_ms_p50": percentile_ms(samples, 50),
-                "search_ms_p99": percentile_ms(samples, 99),
-                "search_qps_batched": round(len(queries) / batch_s, 1),
-                "recall_at_1": round(float(np.mean(found[:, 0] == truth[name])), 4),
+                **measured,
                 "memory_mb": round(hnsw_mb, 1),
                 "index_mb": round(hnsw_index_mb, 1),
                 "queries": name,
@@ -233,20 +255,18 @@ def bench_ivf(
     for nprobe in sweep:
         index.config = dataclasses.replace(config, ivf_nprobe=nprobe)
         for name, queries in query_sets.items():
-            faiss.omp_set_num_threads(build_threads)
-            started = time.perf_counter()
-            found = [hits[0].seq for hits in index.search(queries, 1)]
-            batch_s = time.perf_counter() - started
-            faiss.omp_set_num_threads(1)
-            samples = time_single_queries(functools.partial(index.search, k=args.k), queries)
+            measured = measure_ann(
+                lambda q, i=index: np.asarray([hits[0].seq for hits in i.search(q, 1)]),
+                functools.partial(index.search, k=args.k),
+                queries,
+                truth[name],
+                build_threads,
+            )
             yield {
                 "index": "ivf",
                 **common,
                 "add_per_s": round(places / build_s),
-                "search_ms_p50": percentile_ms(samples, 50),
-                "search_ms_p99": percentile_ms(samples, 99),
-                "search_qps_batched": round(len(queries) / batch_s, 1),
-                "recall_at_1": round(float(np.mean(np.asarray(found) == truth[name])), 4),
+                **measured,
                 "memory_mb": round(memory_mb, 1),
                 "queries": name,
                 "ivf": ivf_factory_string(args.dim, nlist),
