@@ -3,8 +3,9 @@ answers, and hand them to `evaluation.report`. It talks to the service only thro
 (`service.client.PRFusionClient`), as an outside evaluation would.
 
 Resumable: places the server already holds for the section are not enrolled again, and answers of
-finished query batches are appended to ``OUT/queries.partial.jsonl`` and reused by a re-run (delete
-that file, or pass a new OUT, to query afresh, e.g. after changing the model).
+finished query batches are appended to ``OUT/queries.partial.jsonl`` and reused by a re-run. The file
+starts with the key its answers belong to (server checkpoint, section, k); answers of another key, e.g.
+left by a run against a different model, are discarded, never mixed in.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import math
 import os
 import platform
 import re
+import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -202,24 +204,34 @@ def enroll_database(
 
 
 class QueryCache:
-    """Answers already obtained, keyed by (pass, run, frame); appended to a JSONL file as batches finish."""
+    """Answers already obtained, keyed by (pass, run, frame); appended to a JSONL file as batches finish.
 
-    def __init__(self, path: Path) -> None:
+    The first line holds ``key`` (what the answers depend on); a file with another key is started afresh.
+    """
+
+    def __init__(self, path: Path, key: dict[str, Any]) -> None:
         self.path = path
+        self.key = key
         self.answers: dict[tuple[str, str, str], dict[str, Any]] = {}
-        if path.is_file():
-            for line in path.read_text().splitlines():
-                try:
-                    entry = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a line cut short by an interruption
+        self.discarded = 0
+        lines = path.read_text().splitlines() if path.is_file() else []
+        header = _json_or_none(lines[0]) if lines else None
+        if lines and (header or {}).get("cache_key") != key:
+            self.discarded = len(lines) - (1 if header and "cache_key" in header else 0)
+            lines = []
+        if not lines:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps({"cache_key": key}) + "\n")
+            return
+        for line in lines[1:]:
+            entry = _json_or_none(line)
+            if entry is not None:  # None: a line cut short by an interruption
                 self.answers[(entry["pass"], entry["run"], entry["frame"])] = entry["record"]
 
     def get(self, pass_name: str, run: str, frame: str) -> dict[str, Any] | None:
         return self.answers.get((pass_name, run, frame))
 
     def put_many(self, pass_name: str, records: Sequence[dict[str, Any]]) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         with self.path.open("a") as fh:
             for record in records:
                 self.answers[(pass_name, record["run"], record["frame"])] = record
@@ -229,6 +241,14 @@ class QueryCache:
                     )
                     + "\n"
                 )
+
+
+def _json_or_none(line: str) -> dict[str, Any] | None:
+    try:
+        value = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    return value if isinstance(value, dict) else None
 
 
 def _answer_record(run: Run, index: int, answer: dict[str, Any]) -> dict[str, Any]:
@@ -338,12 +358,19 @@ def run_evaluation(options: EvalOptions) -> dict[str, Any]:
             f"got k = {options.k}"
         )
     out = Path(options.out)
-    cache = QueryCache(out / CACHE_NAME)
     with PRFusionClient(
         options.server, options.token, timeout=options.timeout_s, transport=options.transport
     ) as client:
         client.wait_ready(timeout=options.timeout_s)
         info = client.info()
+        key = {"checkpoint_sha256": info.get("checkpoint_sha256"), "section": section, "k": options.k}
+        cache = QueryCache(out / CACHE_NAME, key)
+        if cache.discarded:  # always said: a surprise otherwise
+            print(
+                f"{out / CACHE_NAME}: discarded {cache.discarded} cached answers of another "
+                f"checkpoint/section/k; querying afresh",
+                file=sys.stderr,
+            )
         rig_id = register_rig(client, safe_name(f"{section}-rig"), dataset.calib)
         enrollment = enroll_database(
             client, dataset, section, rig_id, batch_size, options.progress, options.max_batch_bytes

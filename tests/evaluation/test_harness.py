@@ -73,6 +73,26 @@ def test_report_holds_raw_answers_and_recomputes(first_report):
     assert "$TOKEN" in report["command"] and OPERATOR_TOKEN not in (out / "report.md").read_text()
 
 
+def test_cached_answers_of_another_checkpoint_or_k_are_never_reused(tmp_path):
+    from evaluation.harness import QueryCache
+
+    path = tmp_path / "queries.partial.jsonl"
+    key = {"checkpoint_sha256": "a" * 64, "section": "town", "k": 25}
+    cache = QueryCache(path, key)
+    cache.put_many("clean", [{"run": "q_sun", "frame": "000001", "results": []}])
+    assert QueryCache(path, key).get("clean", "q_sun", "000001") == {
+        "run": "q_sun",
+        "frame": "000001",
+        "results": [],
+    }
+    other_model = QueryCache(path, {**key, "checkpoint_sha256": "b" * 64})
+    assert other_model.discarded == 1 and other_model.get("clean", "q_sun", "000001") is None
+    assert QueryCache(path, {**key, "checkpoint_sha256": "b" * 64}).discarded == 0  # the file was restarted
+    assert QueryCache(path, {**key, "k": 5}).discarded == 0 and QueryCache(path, key).answers == {}
+    path.write_text('{"pass": "clean", "run": "q", "frame": "1", "record": {}}\n')  # a file without a key
+    assert QueryCache(path, key).discarded == 1  # older files (no key line) are not trusted either
+
+
 def test_rerun_does_not_re_enroll_and_reuses_cached_answers(first_report, live_server, dataset_dir, tmp_path):
     out, report = first_report
     again = run_evaluation(
@@ -125,7 +145,8 @@ def test_robustness_sweeps(live_server, dataset_dir, tmp_path):
     assert [p["alpha"] for p in robustness["image_noise"]] == [0.0, 0.3]
     assert robustness["query_stride"] == 2
     cached = [
-        json.loads(line)["pass"].split("|")[0] for line in (tmp_path / CACHE_NAME).read_text().splitlines()
+        json.loads(line)["pass"].split("|")[0]
+        for line in (tmp_path / CACHE_NAME).read_text().splitlines()[1:]  # line 1: the cache key
     ]
     assert cached.count("noise-0.3") == 4  # every 2nd of 2 × 4 query frames
     if report["lfm_used"]:
