@@ -1,12 +1,14 @@
-"""`prfusion bench report`: regenerate the measured blocks of docs/BENCHMARKS.md from docs/bench/*.jsonl.
+"""`prfusion bench report`: regenerate the measured blocks of docs/BENCHMARKS.md (and of RESULTS.md's
+runtime table) from docs/bench/*.jsonl.
 
-BENCHMARKS.md is prose written by people around blocks written by this module. A block is
+The documents are prose written by people around blocks written by this module. A block is
 
     <!-- bench:KIND [run=N] -->
     ...generated markdown...
     <!-- /bench -->
 
-where KIND names a renderer below (``model``, ``http``, ``index``, ``index-ivf``, ``index-hnsw``) and
+where KIND names a renderer below (``model``, ``runtime``, ``http``, ``index``, ``index-ivf``,
+``index-hnsw``) and
 ``run`` picks a recorded run of that bench (0 = the first, -1 = the latest, the default). Every figure in
 a block comes from the JSON a ``prfusion bench ... --record`` run appended, so re-running the bench and
 then this command refreshes the document; ``--check`` exits 1 when the document is out of date.
@@ -23,15 +25,22 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 BENCH_DIR = ROOT / "docs" / "bench"
-DOCUMENT = ROOT / "docs" / "BENCHMARKS.md"
+DOCUMENTS = (ROOT / "docs" / "BENCHMARKS.md", ROOT / "docs" / "RESULTS.md")
 BLOCK = re.compile(
     r"(<!-- bench:(?P<kind>[\w-]+)(?: run=(?P<run>-?\d+))? -->\n)(?P<body>.*?)(<!-- /bench -->)", re.S
 )
-PAPER_RATIO = {"prfusion": 65 / 95, "prfusion++": 40 / 95}  # paper's A100 frames/s against MinkLoc++
+PAPER_FPS = {"late-fusion": 95, "prfusion": 65, "prfusion++": 40}  # paper's Table "Runtime", A100
+PAPER_GPU_GB = {"late-fusion": 2.0, "prfusion": 2.2, "prfusion++": 2.3}
+PAPER_RATIO = {name: PAPER_FPS[name] / PAPER_FPS["late-fusion"] for name in ("prfusion", "prfusion++")}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--document", type=Path, default=DOCUMENT, help="markdown file with bench blocks")
+    parser.add_argument(
+        "--document",
+        type=Path,
+        action="append",
+        help="markdown file with bench blocks (repeatable; default: docs/BENCHMARKS.md and docs/RESULTS.md)",
+    )
     parser.add_argument("--bench-dir", type=Path, default=BENCH_DIR, help="where the .jsonl records are")
     parser.add_argument("--check", action="store_true", help="exit 1 if the document is out of date")
 
@@ -135,6 +144,31 @@ def render_model(bench_dir: Path, run: int) -> str:
         verdict = "met" if fps >= 30 else "missed"
         lines += ["", f"Target ≥ 30 frames/s for prfusion++ at batch 16: **{verdict}** ({fps:.1f})."]
     return "\n".join(lines)
+
+
+def render_runtime(bench_dir: Path, run: int) -> str:
+    """The paper's Table "Runtime" next to ours: late fusion, PRFusion, PRFusion++."""
+    report = pick(read_jsonl(bench_dir / "model.jsonl"), run, "model.jsonl")
+    by_variant = {r["variant"]: r for r in report["results"]}
+    rows = [
+        [
+            name + (" (MinkLoc++-style)" if name == "late-fusion" else ""),
+            fmt(by_variant[name]["fps_b1"]),
+            fmt(by_variant[name]["fps_b16"]),
+            fmt(by_variant[name]["peak_rss_mib"], 0),
+            PAPER_FPS[name],
+            PAPER_GPU_GB[name],
+        ]
+        for name in PAPER_FPS
+        if name in by_variant
+    ]
+    header = ["model", "frames/s (batch 1)", "frames/s (batch 16)", "peak RSS MiB", "paper (A100) FPS"]
+    header += ["paper GPU mem. GB"]
+    return (
+        f"{report['machine']}, {report['torch_threads']} torch thread(s), load average "
+        f"{report['load_average_1m_before']} → {report['load_average_1m_after']}.{recorded(report)}\n\n"
+        + table(header, rows)
+    )
 
 
 def render_http(bench_dir: Path, run: int) -> str:
@@ -329,6 +363,7 @@ def render_index_hnsw(bench_dir: Path, run: int) -> str:
 
 RENDERERS: dict[str, Callable[[Path, int], str]] = {
     "model": render_model,
+    "runtime": render_runtime,
     "http": render_http,
     "index": render_index,
     "index-ivf": render_index_ivf,
@@ -348,17 +383,20 @@ def regenerate(text: str, bench_dir: Path) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    text = args.document.read_text()
-    blocks = len(BLOCK.findall(text))
-    new = regenerate(text, args.bench_dir)
-    if args.check:
-        if new != text:
-            print(f"{args.document} is out of date: run `prfusion bench report`", file=sys.stderr)
-            return 1
-        print(f"{args.document}: {blocks} bench blocks up to date", file=sys.stderr)
-        return 0
-    args.document.write_text(new)
-    print(
-        f"bench report: {blocks} blocks of {args.document} regenerated from {args.bench_dir}", file=sys.stderr
-    )
-    return 0
+    stale = 0
+    for document in args.document or DOCUMENTS:
+        text = document.read_text()
+        blocks = len(BLOCK.findall(text))
+        new = regenerate(text, args.bench_dir)
+        if not args.check:
+            document.write_text(new)
+            print(
+                f"bench report: {blocks} blocks of {document} regenerated from {args.bench_dir}",
+                file=sys.stderr,
+            )
+        elif new != text:
+            stale += 1
+            print(f"{document} is out of date: run `prfusion bench report`", file=sys.stderr)
+        else:
+            print(f"{document}: {blocks} bench blocks up to date", file=sys.stderr)
+    return 1 if stale else 0
