@@ -30,17 +30,43 @@ def embed_run(embedder: Embedder, run, use_calib: bool) -> tuple[np.ndarray, np.
     return embedder.embed_prepared(prepared), run.poses[:, :2]
 
 
-def evaluate(embedder: Embedder, dataset: Dataset, use_calib: bool = True) -> dict:
+def descriptor_blocks(embedder: Embedder) -> dict[str, slice]:
+    """Named column ranges of the descriptor: f_GFM / 2D / 3D GeM blocks as the network concatenates them."""
+    config, c = embedder.config, embedder.config["channels"]
+    names = []
+    if config["head"] == "fusion" and config["gfm"] and config.get("descriptor_gfm", True):
+        names.append("f_gfm")
+    if config["head"] in ("fusion", "late", "image"):
+        names.append("2d")
+    if config["head"] in ("fusion", "late", "points"):
+        names.append("3d")
+    return {name: slice(i * c, (i + 1) * c) for i, name in enumerate(names)}
+
+
+def evaluate(embedder: Embedder, dataset: Dataset, use_calib: bool = True, blocks: bool = False) -> dict:
+    """Per-condition R@1, AR@1, AR@1%; with ``blocks``, also AR@1 of each descriptor block on its own
+    (the same embeddings, columns sliced; a diagnostic of what each block carries)."""
     db_desc, db_xy = embed_run(embedder, dataset.database_runs[0], use_calib)
     n1 = one_percent_n(len(db_desc))
     per_condition, r1_pct = {}, []
+    queries = []
     for run in dataset.query_runs:
         q_desc, q_xy = embed_run(embedder, run, use_calib)
+        queries.append((q_desc, q_xy))
         curve, n_valid = recall_at_n(db_desc, db_xy, q_desc, q_xy, dataset.positive_threshold_m, 25)
         if n_valid:
             per_condition[run.condition] = round(float(curve[0]), 1)
             r1_pct.append(float(curve[n1 - 1]))
+    block_ar1 = {}
+    if blocks:
+        for name, cols in descriptor_blocks(embedder).items():
+            r1 = [
+                recall_at_n(db_desc[:, cols], db_xy, q[:, cols], xy, dataset.positive_threshold_m, 1)[0][0]
+                for q, xy in queries
+            ]
+            block_ar1[name] = round(float(np.mean(r1)), 1)
     return {
+        **({"block_ar1": block_ar1} if blocks else {}),
         "variant": embedder.variant,
         "checkpoint_sha256": embedder.checkpoint_sha256,
         "calibration": use_calib,
@@ -69,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-rig-too", action="store_true", help="also score LFM variants without a rig")
     parser.add_argument("--out", type=Path, help="write the rows as JSON here")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--blocks", action="store_true", help="also score each descriptor block on its own")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     dataset = read_synthtown(args.dataset)
@@ -76,12 +103,15 @@ def main(argv: list[str] | None = None) -> int:
     started = time.time()
     for path in args.checkpoints:
         embedder = Embedder.load(path)
-        rows.append(evaluate(embedder, dataset))
+        rows.append(evaluate(embedder, dataset, blocks=args.blocks))
         if args.no_rig_too and embedder.uses_calibration:
-            rows.append(evaluate(embedder, dataset, use_calib=False))
+            rows.append(evaluate(embedder, dataset, use_calib=False, blocks=args.blocks))
         print(json.dumps(rows[-1]), file=sys.stderr)
     table = markdown_table(rows)
     print(table)
+    for r in rows:
+        if r.get("block_ar1"):
+            print(f"{r['variant']}: AR@1 of each descriptor block alone: {r['block_ar1']}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"dataset": str(args.dataset), "rows": rows}, indent=2) + "\n")

@@ -110,3 +110,19 @@ def test_embed_rejects_mismatched_lengths(tiny_pp, calib):
 def test_unknown_variant_is_named():
     with pytest.raises(FileNotFoundError, match="known"):
         load_config("prfusion+++")
+
+
+@pytest.mark.parametrize(
+    ("variant", "blocks"),
+    [("prfusion++", ["f_gfm", "2d", "3d"]), ("late-fusion", ["2d", "3d"]), ("points", ["3d"])],
+)
+def test_descriptor_blocks_tile_the_descriptor(variant, blocks, tmp_path):
+    from model.evaluate import descriptor_blocks
+
+    path = tmp_path / f"{variant}.pt"
+    init_checkpoint(path, variant, TINY, seed=1)
+    emb = Embedder.load(path)
+    found = descriptor_blocks(emb)
+    assert list(found) == blocks
+    covered = np.concatenate([np.arange(emb.descriptor_dim)[s] for s in found.values()])
+    assert covered.tolist() == list(range(emb.descriptor_dim))
