@@ -43,7 +43,9 @@ class Embedder:
         self.descriptor_dim: int = int(model.descriptor_dim)
         self.checkpoint_sha256: str = checkpoint_sha256
         self.uses_calibration: bool = uses_calibration(config)
-        self.max_batch: int = 16
+        # Forward passes of at most 8 frames: per-frame network cost is lowest there on the 2-core CPU
+        # (13.5 ms at 8 against 14.5 at 16 and 19.1 at 1, prfusion++, 2 threads; docs/MODEL.md § Speed).
+        self.max_batch: int = 8
         self.preprocess_config = PreprocessConfig.from_dict(config["preprocess"])
         self._uses_images = uses_images(config)
         self._uses_points = uses_points(config)
