@@ -26,6 +26,7 @@ import numpy as np
 from tqdm import tqdm
 
 from service.client import FramePayload, PRFusionClient
+from service.settings import Settings
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
@@ -45,14 +46,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="1,8",
         help="server micro-batch sizes to compare, comma separated (1 = no micro-batching), e.g. 1,8",
     )
+    defaults = Settings.model_fields  # by default the bench measures the server as `prfusion serve` runs it
     parser.add_argument(
         "--torch-threads",
-        default="1",
+        default=str(defaults["torch_threads"].default),
         help="server torch thread counts to compare, comma separated, e.g. 1,2",
     )
     parser.add_argument(
         "--workers",
-        default="1",
+        default=str(defaults["workers"].default),
         help="server inference worker threads to compare (PRFUSION_WORKERS), comma separated, e.g. 1,2",
     )
 

@@ -42,10 +42,12 @@ class Settings(BaseSettings):
     # Inference: a micro-batching queue in front of the model.
     micro_batch_size: int = Field(8, ge=1)
     micro_batch_wait_ms: float = Field(4.0, ge=0.0)
-    workers: int = Field(1, ge=1, le=8)  # inference worker threads sharing the one model
+    # Two inference workers of one torch thread each: on the 2-core reference box two forward passes run
+    # side by side under load (41 queries/s at 16 clients against 26 with one worker) while a lone
+    # client keeps the one-thread latency (p50 47 ms; 2 threads: 52 ms); docs/BENCHMARKS.md, HTTP.
+    # 0 torch threads: all cores.
+    workers: int = Field(2, ge=1, le=8)  # inference worker threads sharing the one model
     preprocess_workers: int = Field(2, ge=1, le=64)  # threads decoding uploads and preprocessing frames
-    # 1 by default: on the 2-core reference box one core runs the model while the other decodes and
-    # preprocesses the next frames; 2 threads measured slower there (docs/BENCHMARKS.md, HTTP). 0: all cores.
     torch_threads: int = Field(1, ge=0)
     faiss_threads: int = Field(1, ge=0)
 
