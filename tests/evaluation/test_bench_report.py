@@ -8,6 +8,7 @@ import json
 import pytest
 
 from evaluation import bench, bench_report
+from service.settings import Settings
 
 
 def write_jsonl(path, rows):
@@ -55,8 +56,10 @@ def http_record(ratio: float, p50: float) -> dict:
         "model": "prfusion++",
         "runs": [
             {
-                "micro_batch": 8,
-                "torch_threads": 1,
+                # the service's default setting (service/settings.py), which the verdict line is about
+                "micro_batch": Settings.model_fields["micro_batch_size"].default,
+                "torch_threads": Settings.model_fields["torch_threads"].default,
+                "workers": Settings.model_fields["workers"].default,
                 "batch_enroll": {"frames_per_s": 25.0},
                 "queries": queries,
                 "throughput_ratio_16_vs_1": ratio,
