@@ -13,8 +13,8 @@ Concurrency (one process per data directory, enforced with a lock file):
   a time; ``check_same_thread=False`` because threads change), so they run in parallel with the writer
   thanks to WAL;
 * searches share the FAISS index under a reader/writer lock; an index mutation takes it exclusively,
-  so a search sees a batch entirely or not at all. Rebuilds and the flat -> HNSW switch build the new
-  index while searches continue on the old one, then swap it in under the exclusive lock.
+  so a search sees a batch entirely or not at all. Rebuilds, the flat -> ANN switch and IVF re-training
+  build the new index while searches continue on the old one, then swap it in under the exclusive lock.
 """
 
 from __future__ import annotations
