@@ -236,8 +236,9 @@ class PlaceIndex:
         ids = np.asarray(seqs, dtype=np.int64)
         if self.index_type == "flat":
             self.faiss_index.remove_ids(faiss.IDSelectorBatch(ids))
-        else:
-            self._tombstones.update(ids.tolist())
+            return
+        self._tombstones.update(ids.tolist())
+        if self.index_type == "hnsw":  # IVF filters hits by label instead (fast-scan ignores selectors)
             inner = faiss.IDSelectorBatch(np.fromiter(self._tombstones, dtype=np.int64))
             self._exclude = (faiss.IDSelectorNot(inner), inner)
 

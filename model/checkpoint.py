@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from model.config import load_config, validate_config
+from model.config import load_config, validate_config, with_legacy_defaults
 
 FORMAT = "prfusion-checkpoint/1"
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -64,6 +64,7 @@ def read_checkpoint(path: str | Path) -> dict:
         raise ValueError(f"{path} is not a readable PRFusion checkpoint: {exc}") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path} is not a PRFusion checkpoint (expected format {FORMAT!r})")
+    payload["config"] = with_legacy_defaults(payload["config"])
     validate_config(payload["config"])
     return payload
 

@@ -77,6 +77,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "diffusion": {"k": 25, "solver": "rk4", "steps": 1, "key_dim": 32},
 }
 
+# Keys added after checkpoints were shipped, with the behaviour those checkpoints were trained with.
+LEGACY_DEFAULTS: dict[str, Any] = {"gfm_gate": False, "gfm_merge": "add", "descriptor_gfm": True}
+
 _HEADS = ("fusion", "late", "image", "points")
 _METRICS = ("ode", "direct", "ones")
 _ACTIVATIONS = ("relu", "identity")
@@ -117,6 +120,11 @@ def load_config(name_or_path: str | Path, overrides: dict | None = None) -> dict
     return config
 
 
+def with_legacy_defaults(config: dict) -> dict:
+    """A stored config completed with the keys it predates (``LEGACY_DEFAULTS``), so code can index it."""
+    return {**LEGACY_DEFAULTS, **config}
+
+
 def validate_config(config: dict) -> None:
     """Raise ValueError naming the bad key, so a typo in a config fails at load, not mid-training."""
     unknown = set(config) - set(DEFAULT_CONFIG) - {"training"}
@@ -135,8 +143,8 @@ def validate_config(config: dict) -> None:
                 f"{where}.solver {solver!r} is not a fixed-step torchdiffeq solver ({_FIXED_STEP_SOLVERS}); "
                 "adaptive solvers have unbounded inference cost"
             )
-    if config.get("gfm_merge", "add") not in _GFM_MERGES:  # older checkpoints lack the key
-        raise ValueError(f"gfm_merge must be one of {_GFM_MERGES}, got {config.get('gfm_merge')!r}")
+    if config["gfm_merge"] not in _GFM_MERGES:
+        raise ValueError(f"gfm_merge must be one of {_GFM_MERGES}, got {config['gfm_merge']!r}")
     if config["channels"] % att["heads"]:
         raise ValueError(f"channels {config['channels']} must be divisible by heads {att['heads']}")
     pre = config["preprocess"]

@@ -19,14 +19,17 @@ from model.layers import GeM
 from model.preprocess import PreprocessConfig
 
 
-def descriptor_dim(config: dict) -> int:
-    c = config["channels"]
+def descriptor_blocks(config: dict) -> tuple[str, ...]:
+    """The c-wide blocks of the descriptor, in the order ``PlaceNet.forward`` concatenates them."""
     head = config["head"]
     if head in ("image", "points"):
-        return c
-    if head == "late":
-        return 2 * c
-    return 3 * c if config["gfm"] and config.get("descriptor_gfm", True) else 2 * c
+        return ("2d",) if head == "image" else ("3d",)
+    gfm = head == "fusion" and config["gfm"] and config["descriptor_gfm"]
+    return ("f_gfm", "2d", "3d") if gfm else ("2d", "3d")
+
+
+def descriptor_dim(config: dict) -> int:
+    return config["channels"] * len(descriptor_blocks(config))
 
 
 class PlaceNet(nn.Module):
@@ -47,8 +50,7 @@ class PlaceNet(nn.Module):
         if self.head == "fusion":
             att = config["attention"]
             if config["gfm"]:
-                # checkpoints saved before these keys existed lack them
-                gate, merge = config.get("gfm_gate", False), config.get("gfm_merge", "add")
+                gate, merge = config["gfm_gate"], config["gfm_merge"]
                 gfm_args = (c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"], gate, merge)
                 self.gfm_in = GlobalFusion(*gfm_args)
                 self.gfm_out = GlobalFusion(*gfm_args)
@@ -73,7 +75,7 @@ class PlaceNet(nn.Module):
                 f2d = self.ndm(f2d)
             if self.gfm_out is not None:
                 f2d, f3d, f_gfm = self.gfm_out(f2d, f3d, mask)
-                if self.config.get("descriptor_gfm", True):
+                if self.config["descriptor_gfm"]:
                     parts.append(f_gfm)
         if f2d is not None:
             parts.append(self.gem_2d(f2d))

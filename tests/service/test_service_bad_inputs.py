@@ -297,14 +297,17 @@ def _raw_request(port: int, head: bytes, body_chunks, read_timeout: float = 10.0
         return data
 
 
-def test_declared_oversized_body_is_refused_before_it_is_sent(live):
-    head = (
-        b"POST /v1/places HTTP/1.1\r\nHost: x\r\n"
-        + b"Authorization: Bearer "
-        + auth("operator")["Authorization"].split()[1].encode()
-        + b"\r\n"
-        + b"Content-Type: multipart/form-data; boundary=xyz\r\nContent-Length: 1000000000\r\n\r\n"
+def _enroll_head(length_header: bytes) -> bytes:
+    """Raw request head of an operator's multipart POST /v1/places with the given body-length header."""
+    token = auth("operator")["Authorization"].split()[1].encode()
+    return (
+        b"POST /v1/places HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer " + token + b"\r\n"
+        b"Content-Type: multipart/form-data; boundary=xyz\r\n" + length_header + b"\r\n\r\n"
     )
+
+
+def test_declared_oversized_body_is_refused_before_it_is_sent(live):
+    head = _enroll_head(b"Content-Length: 1000000000")
     started = time.monotonic()
     answer = _raw_request(live.port, head, [b"--xyz\r\n"])  # 1 GB announced, 7 bytes sent
     assert answer.startswith(b"HTTP/1.1 413"), answer[:200]
@@ -313,13 +316,7 @@ def test_declared_oversized_body_is_refused_before_it_is_sent(live):
 
 
 def test_chunked_body_over_the_limit_is_cut_off(live):
-    head = (
-        b"POST /v1/places HTTP/1.1\r\nHost: x\r\n"
-        + b"Authorization: Bearer "
-        + auth("operator")["Authorization"].split()[1].encode()
-        + b"\r\n"
-        + b"Content-Type: multipart/form-data; boundary=xyz\r\nTransfer-Encoding: chunked\r\n\r\n"
-    )
+    head = _enroll_head(b"Transfer-Encoding: chunked")
     piece = b"x" * (256 * 1024)
     chunk = f"{len(piece):x}\r\n".encode() + piece + b"\r\n"
     # 4.25 MiB sent against the 4 MiB limit, and the body never ends: the 413 cannot come from a full
