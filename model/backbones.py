@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from model.batch import Batch
+from model.layers import gather_rows
 
 
 def _conv_block(c_in: int, c_out: int, stride: int) -> nn.Sequential:
@@ -39,7 +40,7 @@ class ImageBackbone(nn.Module):
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int]]:
         fmap = self.proj(self.body(images))
         h, w = fmap.shape[-2:]
-        return fmap.flatten(2).transpose(1, 2), (h, w)
+        return fmap.flatten(2).transpose(1, 2).contiguous(), (h, w)
 
 
 def scatter_mean(values: torch.Tensor, index: torch.Tensor, size: int) -> torch.Tensor:
@@ -73,12 +74,9 @@ class MessagePassing(nn.Module):
         self.out = nn.Linear(channels, channels)
 
     def forward(self, h: torch.Tensor, xyz: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
-        b, n, c = h.shape
-        k = knn.shape[-1]
         m = self.msg(self.norm(h))
-        flat = knn.reshape(b, n * k, 1)
-        neighbours = torch.gather(m, 1, flat.expand(-1, -1, c)).view(b, n, k, c)
-        rel = torch.gather(xyz, 1, flat.expand(-1, -1, 3)).view(b, n, k, 3) - xyz.unsqueeze(2)
+        neighbours = gather_rows(m, knn)
+        rel = gather_rows(xyz, knn) - xyz.unsqueeze(2)
         message = torch.relu(neighbours + self.pos(rel / 10.0)).amax(dim=2)
         return h + self.out(message)
 

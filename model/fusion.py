@@ -6,7 +6,7 @@ import torch
 from torch import nn
 from torchdiffeq import odeint
 
-from model.layers import MLP, GeM, build_attention, masked_mean
+from model.layers import MLP, GeM, build_attention, gather_rows, masked_mean
 
 
 def strided_indices(n_valid: torch.Tensor, count: int, offset: torch.Tensor) -> torch.Tensor:
@@ -19,10 +19,6 @@ def strided_indices(n_valid: torch.Tensor, count: int, offset: torch.Tensor) -> 
     pos = (steps[None, :] + offset[:, None].double()) * n_valid[:, None].double() / count
     idx = pos.floor().long()
     return torch.minimum(idx, (n_valid[:, None] - 1).clamp(min=0))
-
-
-def _gather_tokens(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    return torch.gather(x, 1, idx.unsqueeze(-1).expand(-1, -1, x.shape[-1]))
 
 
 class GlobalFusion(nn.Module):
@@ -65,8 +61,8 @@ class GlobalFusion(nn.Module):
         idx3 = strided_indices(n_valid, self.tokens_3d, self._offsets(b, f2d.device))
         tokens = torch.cat(
             [
-                _gather_tokens(f2d, idx2),
-                _gather_tokens(f3d, idx3),
+                gather_rows(f2d, idx2),
+                gather_rows(f3d, idx3),
                 f2d.mean(dim=1, keepdim=True),
                 masked_mean(f3d, mask3d).unsqueeze(1),
             ],
@@ -198,9 +194,7 @@ class NeuralDiffusion(nn.Module):
     def diffuse(self, x: torch.Tensor) -> torch.Tensor:
         """A X without forming A: a weighted sum over each token's K neighbours."""
         idx, weights = self.neighbours(x)
-        b, length, k = idx.shape
-        gathered = torch.gather(x, 1, idx.reshape(b, length * k, 1).expand(-1, -1, x.shape[-1]))
-        return torch.einsum("blk,blkc->blc", weights, gathered.view(b, length, k, -1))
+        return torch.einsum("blk,blkc->blc", weights, gather_rows(x, idx))
 
     def dynamics(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         return self.w_x(self.diffuse(x) - x)

@@ -26,6 +26,16 @@ def gem(x: torch.Tensor, p: torch.Tensor | float, mask: torch.Tensor | None = No
     return mean.clamp(min=eps).pow(1.0 / p)
 
 
+def gather_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """B×M×C rows of B×N×C ``x`` picked per frame by B×M ``idx``: the same values as
+    ``torch.gather(x, 1, idx[..., None].expand(..., C))``, as one row copy (index_select), which on a
+    CPU is several times faster than gather's per-element indexing (NDM and the KNN spent a third of
+    the forward pass there)."""
+    b, n, c = x.shape
+    offsets = torch.arange(b, device=idx.device).mul_(n).view(b, *([1] * (idx.dim() - 1)))
+    return x.reshape(b * n, c).index_select(0, (idx + offsets).reshape(-1)).view(*idx.shape, c)
+
+
 class GeM(nn.Module):
     """GeM pooling with a learnable exponent p (Radenović et al.), as the paper's eq. (gem)."""
 

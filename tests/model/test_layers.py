@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from model.config import DEFAULT_CONFIG
-from model.layers import GeM, ManifoldMetric, MetricAttention, build_attention, gem
+from model.layers import GeM, ManifoldMetric, MetricAttention, build_attention, gather_rows, gem
 
 
 def test_gem_matches_hand_computed_value():
@@ -81,3 +81,12 @@ def test_unknown_solver_rejected():
 
     with pytest.raises(ValueError, match="fixed-step"):
         load_config("prfusion++", {"attention": {"solver": "dopri5"}})
+
+
+def test_gather_rows_equals_torch_gather_bit_for_bit():
+    torch.manual_seed(0)
+    x = torch.randn(3, 50, 16).transpose(1, 2).contiguous().transpose(1, 2)  # non-contiguous too
+    for idx in (torch.randint(0, 50, (3, 7)), torch.randint(0, 50, (3, 50, 5))):
+        flat = idx.reshape(3, -1, 1).expand(-1, -1, 16)
+        expected = torch.gather(x, 1, flat).view(*idx.shape, 16)
+        assert torch.equal(gather_rows(x, idx), expected)
