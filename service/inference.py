@@ -3,7 +3,9 @@
 Requests put (image, points, calibration) items on a queue and await a future. A worker takes the
 first item, then keeps collecting until it holds ``max_batch`` items or ``max_wait_ms`` has passed,
 and runs a single forward pass for all of them, so concurrent clients share forward passes and
-throughput grows with concurrency while a lone client waits at most ``max_wait_ms`` extra.
+throughput grows with concurrency. It waits only while more frames are on their way (being
+prepared for this queue): a lone client's frame goes straight to the model instead of sitting out
+``max_wait_ms`` for company that is not coming.
 
 With ``prepare`` + ``embed_prepared`` (the Embedder has both), per-frame preprocessing (voxelising,
 projecting, resizing) runs on ``prepare_executor`` (the service's small CPU pool) instead of the
@@ -71,6 +73,8 @@ class InferenceQueue:
         ]
         self._on_batch = on_batch
         self._started = False
+        self._preparing = 0  # frames admitted by embed/embed_many whose preprocessing has not finished
+        self._preparing_lock = threading.Lock()
 
     def start(self) -> None:
         if not self._started:
@@ -100,33 +104,51 @@ class InferenceQueue:
         self._queue.put(item)
         return item.future
 
-    async def _prepared(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> Any:
-        if self._prepare is None:
-            return (image, points, calib)
-        loop = asyncio.get_running_loop()
-        return await loop.run_in_executor(self._prepare_executor, self._prepare, image, points, calib)
+    def _announce(self, frames: int) -> None:
+        """Count frames whose preparation is under way (negative: they were queued or failed)."""
+        with self._preparing_lock:
+            self._preparing += frames
+
+    async def _embed_announced(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None):
+        """Prepare one announced frame, queue it, then stop counting it as on its way (in that order,
+        so a worker never sees neither the frame nor its announcement)."""
+        try:
+            if self._prepare is None:
+                frame: Any = (image, points, calib)
+            else:
+                loop = asyncio.get_running_loop()
+                frame = await loop.run_in_executor(
+                    self._prepare_executor, self._prepare, image, points, calib
+                )
+            future = self._submit_prepared(frame)
+        finally:
+            self._announce(-1)
+        return await asyncio.wrap_future(future)
 
     async def embed(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> np.ndarray:
-        frame = await self._prepared(image, points, calib)
-        return await asyncio.wrap_future(self._submit_prepared(frame))
+        self._announce(1)
+        return await self._embed_announced(image, points, calib)
 
     async def embed_many(
         self, frames: Sequence[tuple[np.ndarray, np.ndarray, Calibration | None]]
     ) -> list[np.ndarray]:
-        prepared = await asyncio.gather(*(self._prepared(*frame) for frame in frames))
-        futures = [asyncio.wrap_future(self._submit_prepared(frame)) for frame in prepared]
-        return list(await asyncio.gather(*futures))
+        self._announce(len(frames))
+        return list(await asyncio.gather(*(self._embed_announced(*frame) for frame in frames)))
 
     # -- worker side ------------------------------------------------------------------------------
 
     def _collect(self, first: EmbedItem) -> tuple[list[EmbedItem], bool]:
-        """The first item plus whatever arrives within the wait; True when a stop sentinel was seen."""
+        """The first item plus what is queued or arrives within the wait while frames are still being
+        prepared; True when a stop sentinel was seen."""
         batch = [first]
         deadline = time.monotonic() + self.max_wait_s
         while len(batch) < self.max_batch:
             remaining = deadline - time.monotonic()
             try:
-                item = self._queue.get(timeout=remaining) if remaining > 0 else self._queue.get_nowait()
+                if remaining > 0 and self._preparing > 0:
+                    item = self._queue.get(timeout=remaining)
+                else:
+                    item = self._queue.get_nowait()
             except queue.Empty:
                 break
             if item is None:

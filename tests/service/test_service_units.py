@@ -6,7 +6,8 @@ import argparse
 import asyncio
 import io
 import stat
-import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import httpx
@@ -122,26 +123,60 @@ def test_non_finite_rows_are_dropped():
     np.testing.assert_array_equal(points[3], cloud[4])
 
 
+def _marker_queue(max_batch: int, max_wait_ms: float, sizes: list[int], prepare_s: float = 0.0):
+    """An InferenceQueue whose 'descriptor' of a frame is its marker value (points[0, 0])."""
+
+    def prepare(image, points, calib):
+        time.sleep(prepare_s)
+        return float(points[0, 0])
+
+    def embed_prepared(markers):
+        sizes.append(len(markers))
+        return np.stack([np.full(4, m, np.float32) for m in markers])
+
+    return InferenceQueue(
+        None,
+        max_batch=max_batch,
+        max_wait_ms=max_wait_ms,
+        prepare=prepare,
+        embed_prepared=embed_prepared,
+        prepare_executor=ThreadPoolExecutor(8),
+    )
+
+
+def _frame(marker: float):
+    return np.zeros((2, 2, 3), np.uint8), np.full((1, 4), marker, np.float32), None
+
+
 def test_micro_batching_collects_concurrent_requests():
     sizes: list[int] = []
-    gate = threading.Event()
-
-    def embed(images, points, calibs):
-        gate.wait(5)
-        sizes.append(len(images))
-        return np.stack([np.full(4, float(p[0, 0]), np.float32) for p in points])
-
-    queue = InferenceQueue(embed, max_batch=8, max_wait_ms=200, workers=1)
+    queue = _marker_queue(max_batch=8, max_wait_ms=2000, sizes=sizes, prepare_s=0.05)
     queue.start()
+
+    async def run():
+        return await asyncio.gather(*(queue.embed(*_frame(float(i))) for i in range(8)))
+
     try:
-        frames = [(np.zeros((2, 2, 3), np.uint8), np.full((1, 4), i, np.float32), None) for i in range(8)]
-        futures = [queue.submit(*f) for f in frames]
-        gate.set()
-        results = [f.result(timeout=10) for f in futures]
+        results = asyncio.run(run())
     finally:
         queue.stop()
-    assert sizes == [8]
+    assert sizes == [8]  # the worker waited for the frames still being prepared
     assert [r[0] for r in results] == [float(i) for i in range(8)]  # each caller gets its own row
+
+
+def test_lone_frame_is_not_held_for_company():
+    """With nothing else on its way, a frame goes to the model at once, not after max_wait_ms."""
+    sizes: list[int] = []
+    queue = _marker_queue(max_batch=8, max_wait_ms=60_000, sizes=sizes)
+    queue.start()
+    try:
+        started = time.monotonic()
+        result = asyncio.run(queue.embed(*_frame(3.0)))
+        elapsed = time.monotonic() - started
+    finally:
+        queue.stop()
+    assert result[0] == 3.0 and sizes == [1]
+    assert elapsed < 30  # held for the wait it would be a full minute
 
 
 def test_one_bad_frame_does_not_fail_its_batch():
