@@ -185,16 +185,17 @@ class NeuralDiffusion(nn.Module):
         return top.indices, torch.softmax(top.values, dim=-1)
 
     def adjacency(self, x: torch.Tensor) -> torch.Tensor:
-        """Dense B×L×L row-stochastic A (for inspection and tests; ``dynamics`` stays sparse)."""
+        """Dense B×L×L row-stochastic A: K weights a row, the rest zeros."""
         idx, weights = self.neighbours(x)
         return torch.zeros(*x.shape[:2], x.shape[1], dtype=x.dtype, device=x.device).scatter_(
             -1, idx, weights
         )
 
     def diffuse(self, x: torch.Tensor) -> torch.Tensor:
-        """A X without forming A: a weighted sum over each token's K neighbours."""
-        idx, weights = self.neighbours(x)
-        return torch.einsum("blk,blkc->blc", weights, gather_rows(x, idx))
+        """A X as one dense B×L×L by B×L×C product. The similarity behind A is dense L×L already;
+        gathering each token's K neighbours instead built a B×L×K×C tensor (15 MB at batch 4) whose
+        allocation and page faults cost 5x the product (docs/MODEL.md § Speed)."""
+        return torch.bmm(self.adjacency(x), x)
 
     def dynamics(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         return self.w_x(self.diffuse(x) - x)
