@@ -29,6 +29,10 @@ from service.client import FramePayload, PRFusionClient
 from service.settings import Settings
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+# Each client sends at least this many queries per level, so a level's throughput is measured at a
+# steady state rather than dominated by the first burst and the last stragglers (at 2 per client the
+# last forward pass often ran on one worker while the other idled).
+_PER_CLIENT = 8
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,7 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped prfusion++)")
     parser.add_argument("--clients", default="1,4,16", help="concurrency levels, comma separated")
     parser.add_argument(
-        "--queries", type=int, default=24, help="queries per client count level (at least 2/client)"
+        "--queries",
+        type=int,
+        default=24,
+        help=f"queries per client count level (at least {_PER_CLIENT} per client)",
     )
     parser.add_argument("--frames", type=int, default=32, help="database frames to enroll")
     parser.add_argument("--batch", type=int, default=16, help="frames per batch enrollment request")
@@ -111,11 +118,19 @@ class Server:
         self.url = f"http://127.0.0.1:{self.port}"
 
     def cpu_seconds(self) -> float:
-        """User + system CPU time of the server process so far (all its threads)."""
+        """User + system CPU time of the server so far: all its threads and its inference worker
+        processes."""
         import psutil
 
-        times = psutil.Process(self.process.pid).cpu_times()
-        return float(times.user + times.system)
+        server = psutil.Process(self.process.pid)
+        total = 0.0
+        for process in [server, *server.children(recursive=True)]:
+            try:
+                times = process.cpu_times()
+            except psutil.NoSuchProcess:  # a worker that is being restarted
+                continue
+            total += times.user + times.system
+        return total
 
     def stop(self) -> None:
         self.process.terminate()
@@ -131,7 +146,7 @@ def _percentile(values: list[float], q: float) -> float:
 
 def measure_queries(url: str, token: str, frames: list[FramePayload], clients: int, total: int) -> dict:
     """``total`` queries spread over ``clients`` threads, each with its own connection."""
-    per_client = max(2, total // clients)
+    per_client = max(2, total // clients)  # run() asks for at least _PER_CLIENT
     latencies: list[float] = []
     server_timings: list[dict[str, float]] = []
     lock = threading.Lock()
@@ -246,7 +261,7 @@ def run(args: argparse.Namespace) -> dict:
                 )
             for clients in tqdm(levels, desc="query levels", file=sys.stderr):
                 for result, server in zip(runs, servers, strict=True):
-                    total = max(args.queries, 2 * clients)
+                    total = max(args.queries, _PER_CLIENT * clients)
                     frames_before, passes_before = batch_counters(server.url)
                     cpu_before = server.cpu_seconds()
                     level = measure_queries(server.url, server.token, query_frames, clients, total)

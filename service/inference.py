@@ -7,10 +7,13 @@ throughput grows with concurrency. It waits only while more frames are on their 
 prepared for this queue): a lone client's frame goes straight to the model instead of sitting out
 ``max_wait_ms`` for company that is not coming.
 
-With ``prepare`` + ``embed_prepared`` (the Embedder has both), per-frame preprocessing (voxelising,
-projecting, resizing) runs on ``prepare_executor`` (the service's small CPU pool) instead of the
-model's worker, so it overlaps with the forward pass of the previous batch rather than queueing
-behind it, while the pool's size bounds how many cores preprocessing can take from the model.
+With ``runners`` (one callable per worker thread, e.g. a worker process's ``embed``; see
+service/workers.py) each worker thread hands its batches of raw frames to its own runner, which
+prepares and embeds them elsewhere. Otherwise, with ``prepare`` + ``embed_prepared`` (the
+Embedder has both), per-frame preprocessing (voxelising, projecting, resizing) runs on
+``prepare_executor`` (the service's small CPU pool) instead of the model's worker, so it overlaps
+with the forward pass of the previous batch rather than queueing behind it, while the pool's size
+bounds how many cores preprocessing can take from the model.
 """
 
 from __future__ import annotations
@@ -53,23 +56,29 @@ class InferenceQueue:
         prepare: Callable[[np.ndarray, np.ndarray, Calibration | None], Any] | None = None,
         embed_prepared: Callable[[Sequence[Any]], np.ndarray] | None = None,
         prepare_executor: Executor | None = None,
+        runners: Sequence[Callable[[Sequence[Any]], np.ndarray]] | None = None,
     ) -> None:
         if max_batch < 1 or workers < 1:
             raise ValueError("max_batch and workers must be at least 1")
         if (prepare is None) != (embed_prepared is None):
             raise ValueError("give both prepare and embed_prepared, or neither")
+        if runners is not None and (prepare is not None or not runners):
+            raise ValueError("runners take raw frames: give at least one, and no prepare")
         self._prepare = prepare
         self._prepare_executor = prepare_executor
-        if embed_prepared is not None:
-            self._run_batch = embed_prepared
-        else:
-            self._run_batch = lambda frames: embed(*(list(column) for column in zip(*frames, strict=True)))
+        if runners is None:
+
+            def embed_raw(frames: Sequence[Any]) -> np.ndarray:
+                return embed(*(list(column) for column in zip(*frames, strict=True)))
+
+            runners = [embed_prepared or embed_raw] * workers
+        self._runners = list(runners)
         self.max_batch = max_batch
         self.max_wait_s = max_wait_ms / 1000.0
         self._queue: queue.Queue[EmbedItem | None] = queue.Queue()
         self._threads = [
-            threading.Thread(target=self._run, name=f"prfusion-inference-{i}", daemon=True)
-            for i in range(workers)
+            threading.Thread(target=self._run, args=(run,), name=f"prfusion-inference-{i}", daemon=True)
+            for i, run in enumerate(self._runners)
         ]
         self._on_batch = on_batch
         self._started = False
@@ -156,22 +165,22 @@ class InferenceQueue:
             batch.append(item)
         return batch, False
 
-    def _run(self) -> None:
+    def _run(self, run_batch: Callable[[Sequence[Any]], np.ndarray]) -> None:
         while True:
             first = self._queue.get()
             if first is None:
                 return
             batch, stopping = self._collect(first)
-            self._process([item for item in batch if item.future.set_running_or_notify_cancel()])
+            self._process([item for item in batch if item.future.set_running_or_notify_cancel()], run_batch)
             if stopping:
                 return
 
-    def _process(self, batch: list[EmbedItem]) -> None:
+    def _process(self, batch: list[EmbedItem], run_batch: Callable[[Sequence[Any]], np.ndarray]) -> None:
         if not batch:
             return
         started = time.perf_counter()
         try:
-            out = self._run_batch([item.frame for item in batch])
+            out = run_batch([item.frame for item in batch])
             descriptors = np.asarray(out, dtype=np.float32)
             if descriptors.shape[0] != len(batch):
                 raise RuntimeError(
@@ -183,7 +192,7 @@ class InferenceQueue:
                 return
             log.warning("batched embed failed (%s); retrying %d frames singly", err, len(batch))
             for item in batch:
-                self._process_single(item)
+                self._process_single(item, run_batch)
             return
         elapsed = time.perf_counter() - started
         if self._on_batch is not None:
@@ -191,10 +200,10 @@ class InferenceQueue:
         for item, descriptor in zip(batch, descriptors, strict=True):
             item.future.set_result(descriptor)
 
-    def _process_single(self, item: EmbedItem) -> None:
+    def _process_single(self, item: EmbedItem, run_batch: Callable[[Sequence[Any]], np.ndarray]) -> None:
         started = time.perf_counter()
         try:
-            descriptor = np.asarray(self._run_batch([item.frame]), dtype=np.float32)[0]
+            descriptor = np.asarray(run_batch([item.frame]), dtype=np.float32)[0]
         except Exception as err:
             item.future.set_exception(err)
             return

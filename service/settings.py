@@ -42,11 +42,13 @@ class Settings(BaseSettings):
     # Inference: a micro-batching queue in front of the model.
     micro_batch_size: int = Field(8, ge=1)
     micro_batch_wait_ms: float = Field(4.0, ge=0.0)
-    # Two inference workers of one torch thread each: on the 2-core reference box two forward passes run
-    # side by side under load (41 queries/s at 16 clients against 26 with one worker) while a lone
-    # client keeps the one-thread latency (p50 47 ms; 2 threads: 52 ms); docs/BENCHMARKS.md, HTTP.
-    # 0 torch threads: all cores.
-    workers: int = Field(2, ge=1, le=8)  # inference worker threads sharing the one model
+    # Two inference workers of one torch thread each, each a process with its own copy of the model:
+    # on the 2-core reference box two forward passes run side by side under load, while a lone client
+    # keeps the one-thread latency (docs/BENCHMARKS.md, HTTP). Threads of one process (processes
+    # off) share a GIL, which a forward pass of many small ops mostly holds: 1.4x, not 2x.
+    # 0 torch threads: all cores, shared among the workers.
+    workers: int = Field(2, ge=1, le=8)  # inference workers (micro-batching threads, one process each)
+    inference_processes: bool = True  # False: the workers are threads sharing this process's model
     preprocess_workers: int = Field(2, ge=1, le=64)  # threads decoding uploads and preprocessing frames
     torch_threads: int = Field(1, ge=0)
     faiss_threads: int = Field(1, ge=0)

@@ -86,6 +86,7 @@ class ServiceState:
         self.embedder: EmbedderLike | None = None
         self.store: Any = None
         self.inference: InferenceQueue | None = None
+        self.model_processes: list[Any] = []  # service.workers.ModelProcess when inference_processes
         self.store_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="prfusion-store")
         # Decoding and preprocessing: bounded so concurrent uploads cannot starve the model's threads.
         self.cpu_pool = ThreadPoolExecutor(
@@ -106,19 +107,23 @@ class ServiceState:
         started = time.perf_counter()
         try:
             embedder = self._embedder_factory(self.settings)
-            store = self.store_pool.submit(self._store_factory, self.settings, embedder).result()
+            loading_store = self.store_pool.submit(self._store_factory, self.settings, embedder)
+            self.model_processes = self._start_model_processes(embedder)
+            store = loading_store.result()
             self.embedder, self.store = embedder, store
             batch = max(1, min(self.settings.micro_batch_size, int(getattr(embedder, "max_batch", 64) or 64)))
             staged = hasattr(embedder, "prepare") and hasattr(embedder, "embed_prepared")
+            in_processes = bool(self.model_processes)
             self.inference = InferenceQueue(
                 embedder.embed,
                 max_batch=batch,
                 max_wait_ms=self.settings.micro_batch_wait_ms,
                 workers=self.settings.workers,
                 on_batch=self.metrics.observe_batch,
-                prepare=embedder.prepare if staged else None,
-                embed_prepared=embedder.embed_prepared if staged else None,
+                prepare=embedder.prepare if staged and not in_processes else None,
+                embed_prepared=embedder.embed_prepared if staged and not in_processes else None,
                 prepare_executor=self.cpu_pool,
+                runners=[p.embed for p in self.model_processes] if in_processes else None,
             )
             self.inference.start()
             if self._on_ready is not None:
@@ -145,6 +150,19 @@ class ServiceState:
             },
         )
 
+    def _start_model_processes(self, embedder: EmbedderLike) -> list[Any]:
+        """The inference worker processes, when configured and the model came from a checkpoint file
+        (an injected test double stays in-process)."""
+        path = getattr(embedder, "checkpoint_path", None)
+        if not self.settings.inference_processes or path is None:
+            return []
+        from index.threads import available_cores
+        from service.workers import start_model_processes
+
+        workers = self.settings.workers
+        threads = self.settings.torch_threads or max(1, available_cores() // workers)
+        return start_model_processes(workers, path, embedder.checkpoint_sha256, self.settings.device, threads)
+
     def wait_until_loaded(self, timeout: float | None = None) -> bool:
         if self._loader is not None:
             self._loader.join(timeout)
@@ -155,6 +173,8 @@ class ServiceState:
             self._loader.join(timeout=120)
         if self.inference is not None:
             self.inference.stop()
+        for process in self.model_processes:
+            process.close()
         if self.store is not None:
             self.store_pool.submit(self.store.close).result()
         self.store_pool.shutdown(wait=True)

@@ -18,7 +18,8 @@ def test_bench_runs_every_level_without_errors(tiny_checkpoint):
     for result in report["runs"]:
         assert result["batch_enroll"]["frames"] == 4 and result["batch_enroll"]["batch"] == 2
         assert [q["clients"] for q in result["queries"]] == [1, 2]
-        assert all(q["errors"] == 0 and q["queries"] == 4 for q in result["queries"])
+        # at least bench._PER_CLIENT queries a client, for a steady state
+        assert [(q["errors"], q["queries"]) for q in result["queries"]] == [(0, 8), (0, 16)]
         assert all(q["p99_ms"] >= q["p50_ms"] > 0 for q in result["queries"])
         assert all(1.0 <= q["frames_per_forward"] <= 4 for q in result["queries"])
         assert all(q["server_ms"]["total"] >= q["server_ms"]["descriptor"] > 0 for q in result["queries"])

@@ -7,8 +7,10 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import psutil
 from service_testdata import synthetic_frame
 
 from service.client import PRFusionClient
@@ -52,10 +54,17 @@ def test_acknowledged_places_survive_kill_9(tmp_path, tiny_checkpoint):
             )
             assert single["status"] == "created"
             expected = client.query(*frames[1], k=1)["results"][0]
+            workers = psutil.Process(server.pid).children(recursive=True)
+            assert len(workers) >= 2  # two model workers (and multiprocessing's resource tracker)
     finally:
         server.send_signal(signal.SIGKILL)
         server.wait(timeout=30)
         server.stderr.close()
+    # The killed server's model workers do not outlive it (they would hold memory and the CPU).
+    deadline = time.monotonic() + 30
+    while any(w.is_running() and w.status() != psutil.STATUS_ZOMBIE for w in workers):
+        assert time.monotonic() < deadline, f"orphaned workers: {[w.pid for w in workers if w.is_running()]}"
+        time.sleep(0.1)
 
     port = _free_port()
     restarted = _serve(tmp_path, tiny_checkpoint, port)

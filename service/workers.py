@@ -1,0 +1,229 @@
+"""Inference worker processes: one copy of the model per process, so forward passes run truly in
+parallel.
+
+A forward pass of PRFusion++ is ~2 000 small torch ops, and torch holds Python's GIL while it
+dispatches each of them: two inference *threads* of one process measured 1.38x the throughput of
+one (55.8 against 40.5 frames/s, batch 1, one torch thread each), not 2x, because most of a pass
+is GIL-held dispatch. Each worker here is a spawned process with its own interpreter and model;
+the service's micro-batching threads hand it decoded frames over a pipe (~1 MB a frame, well under
+a millisecond) and get descriptors back. Preprocessing runs in the worker too, next to the model.
+
+A worker that dies (killed, out of memory) fails the batch it held with an error and is started
+again for the next one. A worker whose service died finds its pipe closed and exits (and Linux
+sends it SIGKILL with its parent), so a killed server leaves no orphan holding memory.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import multiprocessing
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger("prfusion.service")
+
+_PR_SET_PDEATHSIG = 1
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+Frame = tuple[np.ndarray, np.ndarray, Any]  # (image, points, calibration or None)
+
+
+class WorkerError(RuntimeError):
+    """The frames could not be embedded by the worker (the message says why)."""
+
+
+def _die_with_parent() -> None:
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def _keep_freed_memory() -> None:
+    """Let glibc reuse freed blocks instead of returning them to the kernel after every op.
+
+    By default a tensor over ~128 kB is its own mmap, unmapped when freed, so each forward pass
+    page-faults its activations in afresh (a 3.8 MB NDM intermediate cost 1.3 ms of faults against
+    0.15 ms reused); keeping up to 256 MB of freed memory per worker costs little (a worker's working
+    set is ~100 MB) and took ~10 % off a batch-1 forward pass.
+    """
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError, AttributeError):
+            libc = ctypes.CDLL("libc.so.6")
+            libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20)  # glibc's maximum on 64-bit
+            libc.mallopt(_M_TRIM_THRESHOLD, 256 << 20)
+
+
+def _serve(conn: Connection, checkpoint: str | None, device: str, torch_threads: int) -> None:
+    """Worker process main: load the model, then answer ("embed", frames) until the pipe closes."""
+    _die_with_parent()
+    _keep_freed_memory()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the service's to handle, then it stops us
+    try:
+        from index.threads import configure_threads
+        from model.embedder import Embedder
+
+        configure_threads(torch_threads=torch_threads)
+        embedder = Embedder.load(checkpoint, device=device)
+    except Exception as err:  # reported to the service, which stays not-ready and says why
+        conn.send(("error", f"{type(err).__name__}: {err}"))
+        return
+    conn.send(("ready", {"checkpoint_sha256": embedder.checkpoint_sha256}))
+    while True:
+        try:
+            op, frames = conn.recv()
+        except (EOFError, OSError):  # the service is gone
+            return
+        if op == "stop":
+            return
+        try:
+            images, points, calibs = (list(column) for column in zip(*frames, strict=True))
+            reply: tuple[str, Any] = ("ok", embedder.embed(images, points, calibs))
+        except Exception as err:
+            reply = ("error", f"{type(err).__name__}: {err}")
+        conn.send(reply)
+
+
+class ModelProcess:
+    """One worker process and the pipe to it; ``embed`` is called by one thread at a time."""
+
+    def __init__(
+        self,
+        checkpoint: Path | None,
+        checkpoint_sha256: str,
+        device: str = "cpu",
+        torch_threads: int = 1,
+        name: str = "prfusion-model",
+        start_timeout_s: float = 300.0,
+    ) -> None:
+        self.checkpoint = str(checkpoint) if checkpoint is not None else None
+        self.checkpoint_sha256 = checkpoint_sha256
+        self.device = device
+        self.torch_threads = torch_threads
+        self.name = name
+        self.start_timeout_s = start_timeout_s
+        self.restarts = 0
+        self._lock = threading.Lock()
+        self._process: multiprocessing.process.BaseProcess | None = None
+        self._conn: Connection | None = None
+
+    @property
+    def pid(self) -> int | None:
+        return self._process.pid if self._process is not None else None
+
+    def is_alive(self) -> bool:
+        return self._process is not None and self._process.is_alive()
+
+    def start(self) -> None:
+        """Spawn the worker and wait until its model is loaded (raises WorkerError if it fails)."""
+        context = multiprocessing.get_context("spawn")  # no fork: torch's thread pools do not survive it
+        conn, child_conn = context.Pipe()
+        process = context.Process(
+            target=_serve,
+            args=(child_conn, self.checkpoint, self.device, self.torch_threads),
+            name=self.name,
+            daemon=True,
+        )
+        process.start()
+        child_conn.close()  # only the worker holds its end: its recv ends when we go
+        self._process, self._conn = process, conn
+        if not conn.poll(self.start_timeout_s):
+            self.close()
+            raise WorkerError(f"{self.name} did not load the model within {self.start_timeout_s:.0f} s")
+        try:
+            status, info = conn.recv()
+        except EOFError:
+            process.join(5)
+            code = process.exitcode
+            self.close()
+            raise WorkerError(f"{self.name} exited while loading the model (exit code {code})") from None
+        if status != "ready":
+            self.close()
+            raise WorkerError(f"{self.name} could not load the model: {info}")
+        if info["checkpoint_sha256"] != self.checkpoint_sha256:
+            self.close()
+            raise WorkerError(
+                f"{self.name} loaded another checkpoint than the service "
+                f"({info['checkpoint_sha256'][:12]} vs {self.checkpoint_sha256[:12]}): "
+                "was the file replaced while starting?"
+            )
+
+    def embed(self, frames: Sequence[Frame]) -> np.ndarray:
+        """(len(frames), D) descriptors. A dead worker is restarted first; one that dies on these
+        frames raises WorkerError (and is restarted on the next call)."""
+        with self._lock:
+            if not self.is_alive():
+                self._restart("it was not running")
+            assert self._conn is not None
+            try:
+                self._conn.send(("embed", list(frames)))
+                status, value = self._conn.recv()
+            except (EOFError, OSError, BrokenPipeError):
+                code = self._process.exitcode if self._process is not None else None
+                self._discard()
+                raise WorkerError(
+                    f"{self.name} died while embedding {len(frames)} frame(s) (exit code {code}); "
+                    "it is restarted for the next request"
+                ) from None
+        if status != "ok":
+            raise WorkerError(value)
+        return value
+
+    def _restart(self, why: str) -> None:
+        self._discard()
+        self.restarts += 1
+        log.warning("restarting %s: %s", self.name, why, extra={"event": "worker_restart"})
+        self.start()
+
+    def _discard(self) -> None:
+        if self._conn is not None:
+            with contextlib.suppress(OSError):
+                self._conn.close()
+        if self._process is not None:
+            if self._process.is_alive():
+                self._process.kill()
+            self._process.join(5)
+        self._process, self._conn = None, None
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Ask the worker to exit; kill it if it does not within ``timeout_s``."""
+        if self._conn is not None and self._process is not None and self._process.is_alive():
+            with contextlib.suppress(OSError, BrokenPipeError):
+                self._conn.send(("stop", None))
+            self._process.join(timeout_s)
+        self._discard()
+
+
+def start_model_processes(
+    count: int, checkpoint: Path | None, checkpoint_sha256: str, device: str, torch_threads: int
+) -> list[ModelProcess]:
+    """``count`` workers, started side by side (each takes seconds to import torch and load)."""
+    workers = [
+        ModelProcess(checkpoint, checkpoint_sha256, device, torch_threads, name=f"prfusion-model-{i}")
+        for i in range(count)
+    ]
+    errors: list[BaseException] = []
+
+    def start(worker: ModelProcess) -> None:
+        try:
+            worker.start()
+        except BaseException as err:  # re-raised below, once every start has ended
+            errors.append(err)
+
+    threads = [threading.Thread(target=start, args=(w,), name=f"start-{w.name}") for w in workers]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    if errors:
+        for worker in workers:
+            worker.close()
+        raise errors[0]
+    return workers
