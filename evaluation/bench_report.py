@@ -176,7 +176,8 @@ def render_http(bench_dir: Path, run: int) -> str:
     rows, enroll, ratios = [], [], []
     for r in report["runs"]:
         setting = (
-            f"micro-batch {r['micro_batch']}, {r['torch_threads']} thread(s), {r.get('workers', 1)} worker(s)"
+            f"micro-batch {r['micro_batch']}, {r['torch_threads']} thread(s), {r.get('workers', 1)} worker "
+            f"{_worker_kind(r)}"
         )
         for q in r["queries"]:
             server = q.get("server_ms", {})
@@ -185,7 +186,7 @@ def render_http(bench_dir: Path, run: int) -> str:
                 [
                     r["micro_batch"],
                     r["torch_threads"],
-                    r.get("workers", 1),
+                    f"{r.get('workers', 1)} {_worker_kind(r)}",
                     q["clients"],
                     fmt(q["p50_ms"]),
                     fmt(q["p99_ms"]),
@@ -217,7 +218,7 @@ def render_http(bench_dir: Path, run: int) -> str:
         ratio = default["throughput_ratio_16_vs_1"]
         setting = (
             f"micro-batch {default['micro_batch']}, {default['torch_threads']} torch thread(s), "
-            f"{default.get('workers', 1)} worker(s)"
+            f"{default.get('workers', 1)} worker {_worker_kind(default)}"
         )
         lines += [
             "",
@@ -228,14 +229,25 @@ def render_http(bench_dir: Path, run: int) -> str:
     return "\n".join(lines)
 
 
+def _worker_kind(run: dict) -> str:
+    """Records from before worker processes (no ``worker_processes``) measured threads."""
+    return "processes" if run.get("worker_processes", False) else "threads"
+
+
 def _default_run(report: dict) -> dict | None:
-    """The run measured with the service's default micro-batch size and torch threads, if any."""
+    """The run measured with the service's default inference settings, if any."""
     from service.settings import Settings
 
     fields = Settings.model_fields
-    wanted = (fields["micro_batch_size"].default, fields["torch_threads"].default, fields["workers"].default)
+    names = ("micro_batch_size", "torch_threads", "workers", "inference_processes")
+    wanted = tuple(fields[name].default for name in names)
     return next(
-        (r for r in report["runs"] if (r["micro_batch"], r["torch_threads"], r.get("workers", 1)) == wanted),
+        (
+            r
+            for r in report["runs"]
+            if (r["micro_batch"], r["torch_threads"], r.get("workers", 1), r.get("worker_processes", False))
+            == wanted
+        ),
         None,
     )
 

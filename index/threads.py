@@ -7,10 +7,11 @@ on a 2-core box fight over the cores and both get slower. Entry points (the serv
 
 Recommended settings on the 2-core reference machine (see docs/BENCHMARKS.md, section Index):
 
-* service: ``configure_threads(torch_threads=2, faiss_threads=1)``. The model forward pass is the
-  expensive step and uses both cores; one FAISS query (``nq = 1``) is single-threaded inside FAISS
-  anyway, and parallel HTTP requests already give search parallelism across request threads, so
-  FAISS OpenMP workers would only spin against torch.
+* service: one torch thread in each of its two inference worker processes (service/workers.py) and
+  ``faiss_threads=1``. Two single-threaded forward passes side by side use both cores under load
+  while a lone query keeps the one-thread latency; one FAISS query (``nq = 1``) is single-threaded
+  inside FAISS anyway, and parallel HTTP requests already give search parallelism across request
+  threads, so FAISS OpenMP workers would only spin against torch.
 * index bench / bulk rebuild: ``configure_threads(torch_threads=1, faiss_threads=2)``: HNSW
   construction and batched flat search parallelise over vectors and want every core.
 """

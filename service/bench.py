@@ -1,10 +1,11 @@
 """`prfusion bench http [--json]`: the service end to end over loopback HTTP, in one run.
 
-Starts one server process per (micro-batch size, torch threads) compared (fresh data directory,
-the shipped checkpoint unless --checkpoint), enrolls a SynthTown database run with batch enrollment, then
-measures query latency (p50/p99) and throughput at 1, 4 and 16 concurrent clients, interleaving the
-servers level by level. Payloads are encoded before timing starts, so the
-numbers are the server's (decode + model + search + HTTP), not the client's encoding.
+Starts one server process per setting compared (micro-batch size, torch threads, workers, worker
+processes or threads; fresh data directory, the shipped checkpoint unless --checkpoint), enrolls a
+SynthTown database run with batch enrollment, then measures query latency (p50/p99) and throughput at
+1, 4 and 16 concurrent clients, interleaving the servers level by level. Payloads are encoded before
+timing starts, so the numbers are the server's (decode + model + search + HTTP), not the client's
+encoding.
 """
 
 from __future__ import annotations
@@ -62,7 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers",
         default=str(defaults["workers"].default),
-        help="server inference worker threads to compare (PRFUSION_WORKERS), comma separated, e.g. 1,2",
+        help="server inference workers to compare (PRFUSION_WORKERS), comma separated, e.g. 1,2",
+    )
+    parser.add_argument(
+        "--processes",
+        default=str(int(defaults["inference_processes"].default)),
+        help="1: workers are processes, 0: threads of the server (PRFUSION_INFERENCE_PROCESSES); e.g. 1,0",
     )
 
 
@@ -98,7 +104,13 @@ class Server:
     """`prfusion serve` in a child process on a free loopback port with throwaway keys and data."""
 
     def __init__(
-        self, checkpoint: Path | None, data_dir: Path, micro_batch: int, torch_threads: int, workers: int = 1
+        self,
+        checkpoint: Path | None,
+        data_dir: Path,
+        micro_batch: int,
+        torch_threads: int,
+        workers: int = 1,
+        processes: bool = True,
     ) -> None:
         self.port = _free_port()
         self.token = secrets.token_urlsafe(16)
@@ -109,6 +121,7 @@ class Server:
             "PRFUSION_MICRO_BATCH_SIZE": str(micro_batch),
             "PRFUSION_TORCH_THREADS": str(torch_threads),
             "PRFUSION_WORKERS": str(workers),
+            "PRFUSION_INFERENCE_PROCESSES": "1" if processes else "0",
         }
         command = [sys.executable, str(REPO_ROOT / "prfusion_cli.py"), "serve", "--port", str(self.port)]
         command += ["--data-dir", str(data_dir)]
@@ -231,7 +244,9 @@ def run(args: argparse.Namespace) -> dict:
     turn, so a change in the machine's load hits the settings being compared alike."""
     levels = [int(c) for c in args.clients.split(",") if c.strip()]
     variants = [
-        (int(size), int(threads), int(workers))
+        (int(size), int(threads), int(workers), bool(int(processes)))
+        for processes in args.processes.split(",")
+        if processes.strip()
         for workers in args.workers.split(",")
         if workers.strip()
         for threads in args.torch_threads.split(",")
@@ -241,10 +256,13 @@ def run(args: argparse.Namespace) -> dict:
     ]
     db_frames, metas, query_frames = _synthtown_payloads(args.seed, args.frames)
     with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as root:
-        servers = [Server(args.checkpoint, Path(root) / f"mb{b}-t{t}-w{w}", b, t, w) for b, t, w in variants]
+        servers = [
+            Server(args.checkpoint, Path(root) / f"mb{b}-t{t}-w{w}-p{int(p)}", b, t, w, p)
+            for b, t, w, p in variants
+        ]
         try:
             runs = []
-            for (size, threads, workers), server in zip(variants, servers, strict=True):
+            for (size, threads, workers, processes), server in zip(variants, servers, strict=True):
                 with PRFusionClient(server.url, server.token, timeout=300) as client:
                     client.wait_ready(timeout=300)
                     info = client.info()
@@ -255,6 +273,7 @@ def run(args: argparse.Namespace) -> dict:
                         "micro_batch": size,
                         "torch_threads": threads,
                         "workers": workers,
+                        "worker_processes": processes,
                         "batch_enroll": enroll,
                         "queries": [],
                     }
@@ -305,7 +324,7 @@ def main(args: argparse.Namespace) -> int:
         enroll = result["batch_enroll"]
         print(
             f"micro-batch {result['micro_batch']}, torch threads {result['torch_threads']}, "
-            f"workers {result['workers']}: "
+            f"workers {result['workers']} ({'processes' if result.get('worker_processes') else 'threads'}): "
             f"batch enroll {enroll['frames']} frames in batches of "
             f"{enroll['batch']}: {enroll['frames_per_s']} frames/s"
         )

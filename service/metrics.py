@@ -44,6 +44,11 @@ class ServiceMetrics:
         )
         self.places = Gauge("prfusion_places", "places in the index", registry=self.registry)
         self.ready = Gauge("prfusion_ready", "1 once model and index are loaded", registry=self.registry)
+        self.worker_restarts = Counter(
+            "prfusion_inference_worker_restarts",
+            "inference worker processes started again after dying",
+            registry=self.registry,
+        )
 
     def observe_request(self, method: str, route: str, status: int, seconds: float) -> None:
         labels = (method, route, str(status))

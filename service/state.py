@@ -161,7 +161,14 @@ class ServiceState:
 
         workers = self.settings.workers
         threads = self.settings.torch_threads or max(1, available_cores() // workers)
-        return start_model_processes(workers, path, embedder.checkpoint_sha256, self.settings.device, threads)
+        return start_model_processes(
+            workers,
+            path,
+            embedder.checkpoint_sha256,
+            self.settings.device,
+            threads,
+            on_restart=self.metrics.worker_restarts.inc,
+        )
 
     def wait_until_loaded(self, timeout: float | None = None) -> bool:
         if self._loader is not None:

@@ -8,9 +8,10 @@ is GIL-held dispatch. Each worker here is a spawned process with its own interpr
 the service's micro-batching threads hand it decoded frames over a pipe (~1 MB a frame, well under
 a millisecond) and get descriptors back. Preprocessing runs in the worker too, next to the model.
 
-A worker that dies (killed, out of memory) fails the batch it held with an error and is started
-again for the next one. A worker whose service died finds its pipe closed and exits (and Linux
-sends it SIGKILL with its parent), so a killed server leaves no orphan holding memory.
+A worker that dies (killed, out of memory) is started again and given the batch it held once more;
+a batch that kills it twice fails with an error. A worker whose service died finds its pipe closed
+and exits, so a killed server leaves no orphan holding memory. (Not PR_SET_PDEATHSIG: Linux sends it
+when the creating *thread* ends, and the service starts its workers from a short-lived loader thread.)
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import multiprocessing
 import signal
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -31,19 +32,12 @@ import numpy as np
 
 log = logging.getLogger("prfusion.service")
 
-_PR_SET_PDEATHSIG = 1
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
 Frame = tuple[np.ndarray, np.ndarray, Any]  # (image, points, calibration or None)
 
 
 class WorkerError(RuntimeError):
     """The frames could not be embedded by the worker (the message says why)."""
-
-
-def _die_with_parent() -> None:
-    if sys.platform.startswith("linux"):
-        with contextlib.suppress(OSError, AttributeError):
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
 def _keep_freed_memory() -> None:
@@ -63,7 +57,6 @@ def _keep_freed_memory() -> None:
 
 def _serve(conn: Connection, checkpoint: str | None, device: str, torch_threads: int) -> None:
     """Worker process main: load the model, then answer ("embed", frames) until the pipe closes."""
-    _die_with_parent()
     _keep_freed_memory()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the service's to handle, then it stops us
     try:
@@ -88,7 +81,10 @@ def _serve(conn: Connection, checkpoint: str | None, device: str, torch_threads:
             reply: tuple[str, Any] = ("ok", embedder.embed(images, points, calibs))
         except Exception as err:
             reply = ("error", f"{type(err).__name__}: {err}")
-        conn.send(reply)
+        try:
+            conn.send(reply)
+        except OSError:  # the service went while we worked
+            return
 
 
 class ModelProcess:
@@ -102,6 +98,7 @@ class ModelProcess:
         torch_threads: int = 1,
         name: str = "prfusion-model",
         start_timeout_s: float = 300.0,
+        on_restart: Callable[[], None] | None = None,
     ) -> None:
         self.checkpoint = str(checkpoint) if checkpoint is not None else None
         self.checkpoint_sha256 = checkpoint_sha256
@@ -110,6 +107,7 @@ class ModelProcess:
         self.name = name
         self.start_timeout_s = start_timeout_s
         self.restarts = 0
+        self._on_restart = on_restart
         self._lock = threading.Lock()
         self._process: multiprocessing.process.BaseProcess | None = None
         self._conn: Connection | None = None
@@ -156,22 +154,27 @@ class ModelProcess:
             )
 
     def embed(self, frames: Sequence[Frame]) -> np.ndarray:
-        """(len(frames), D) descriptors. A dead worker is restarted first; one that dies on these
-        frames raises WorkerError (and is restarted on the next call)."""
+        """(len(frames), D) descriptors. A dead worker is restarted first. A worker that dies with the
+        frames is restarted and given them once more (a kill or an OOM should not fail a request);
+        dying on them twice raises WorkerError."""
         with self._lock:
-            if not self.is_alive():
-                self._restart("it was not running")
-            assert self._conn is not None
-            try:
-                self._conn.send(("embed", list(frames)))
-                status, value = self._conn.recv()
-            except (EOFError, OSError, BrokenPipeError):
-                code = self._process.exitcode if self._process is not None else None
-                self._discard()
-                raise WorkerError(
-                    f"{self.name} died while embedding {len(frames)} frame(s) (exit code {code}); "
-                    "it is restarted for the next request"
-                ) from None
+            for attempt in (1, 2):
+                if not self.is_alive():
+                    self._restart("it was not running")
+                assert self._conn is not None
+                try:
+                    self._conn.send(("embed", list(frames)))
+                    status, value = self._conn.recv()
+                    break
+                except (EOFError, OSError):
+                    code = self._process.exitcode if self._process is not None else None
+                    self._discard()
+                    if attempt == 2:
+                        raise WorkerError(
+                            f"{self.name} died twice while embedding {len(frames)} frame(s) (exit code "
+                            f"{code}); it is restarted for the next request"
+                        ) from None
+                    log.warning("%s died (exit code %s); retrying on a fresh one", self.name, code)
         if status != "ok":
             raise WorkerError(value)
         return value
@@ -179,6 +182,8 @@ class ModelProcess:
     def _restart(self, why: str) -> None:
         self._discard()
         self.restarts += 1
+        if self._on_restart is not None:
+            self._on_restart()
         log.warning("restarting %s: %s", self.name, why, extra={"event": "worker_restart"})
         self.start()
 
@@ -202,11 +207,18 @@ class ModelProcess:
 
 
 def start_model_processes(
-    count: int, checkpoint: Path | None, checkpoint_sha256: str, device: str, torch_threads: int
+    count: int,
+    checkpoint: Path | None,
+    checkpoint_sha256: str,
+    device: str,
+    torch_threads: int,
+    on_restart: Callable[[], None] | None = None,
 ) -> list[ModelProcess]:
     """``count`` workers, started side by side (each takes seconds to import torch and load)."""
     workers = [
-        ModelProcess(checkpoint, checkpoint_sha256, device, torch_threads, name=f"prfusion-model-{i}")
+        ModelProcess(
+            checkpoint, checkpoint_sha256, device, torch_threads, f"prfusion-model-{i}", on_restart=on_restart
+        )
         for i in range(count)
     ]
     errors: list[BaseException] = []

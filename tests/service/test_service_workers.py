@@ -7,6 +7,7 @@ import os
 import signal
 import time
 
+import httpx
 import numpy as np
 import pytest
 from service_testdata import TOKENS, LiveServer, make_settings, synthetic_frame
@@ -94,6 +95,12 @@ def test_server_with_worker_processes_answers_like_one_without(tmp_path, tiny_ch
                 metas = [{"place_id": f"w-{i}", "section": "w", "x": float(i), "y": 0.0} for i in range(4)]
                 client.enroll_batch(frames, metas)
                 answers.append([client.query(*frames[i], k=2)["results"] for i in (0, 3)])
+                if processes:  # killed workers come back, and /metrics counts it
+                    for process in state.model_processes:
+                        os.kill(process.pid, signal.SIGKILL)
+                    assert client.query(*frames[1], k=1)["results"][0]["place_id"] == "w-1"
+                    metrics = httpx.get(f"{server.url}/metrics").text
+                    assert "prfusion_inference_worker_restarts_total 1.0" in metrics
         finally:
             server.stop()
     for with_processes, with_threads in zip(*answers, strict=True):
