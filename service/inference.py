@@ -84,6 +84,8 @@ class InferenceQueue:
         self._started = False
         self._preparing = 0  # frames admitted by embed/embed_many whose preprocessing has not finished
         self._preparing_lock = threading.Lock()
+        self._idle = 0  # workers waiting for a first item
+        self._idle_lock = threading.Lock()
 
     def start(self) -> None:
         if not self._started:
@@ -146,12 +148,25 @@ class InferenceQueue:
 
     # -- worker side ------------------------------------------------------------------------------
 
+    def _share(self) -> int:
+        """How many frames this worker takes: up to ``max_batch``, but no more than its share of what
+        is queued or announced while other workers wait idle. One forward pass of 8 frames on one
+        core is slower than two of 4 on two (a CPU pass costs nearly the same per frame at any batch
+        size), so a batch request of 8 frames is split 4 + 4 instead of leaving a worker idle."""
+        with self._idle_lock:
+            idle = self._idle
+        if idle == 0:
+            return self.max_batch
+        coming = 1 + self._queue.qsize() + self._preparing
+        return max(1, min(self.max_batch, -(-coming // (1 + idle))))
+
     def _collect(self, first: EmbedItem) -> tuple[list[EmbedItem], bool]:
         """The first item plus what is queued or arrives within the wait while frames are still being
-        prepared; True when a stop sentinel was seen."""
+        prepared, up to this worker's share; True when a stop sentinel was seen."""
         batch = [first]
         deadline = time.monotonic() + self.max_wait_s
-        while len(batch) < self.max_batch:
+        share = self._share()
+        while len(batch) < share:
             remaining = deadline - time.monotonic()
             try:
                 if remaining > 0 and self._preparing > 0:
@@ -167,7 +182,11 @@ class InferenceQueue:
 
     def _run(self, run_batch: Callable[[Sequence[Any]], np.ndarray]) -> None:
         while True:
+            with self._idle_lock:
+                self._idle += 1
             first = self._queue.get()
+            with self._idle_lock:
+                self._idle -= 1
             if first is None:
                 return
             batch, stopping = self._collect(first)

@@ -55,6 +55,18 @@ def _keep_freed_memory() -> None:
             libc.mallopt(_M_TRIM_THRESHOLD, 256 << 20)
 
 
+def _warm_up(embedder: Any) -> None:
+    """One throw-away forward pass before reporting ready: the first pass of a fresh process sets up
+    oneDNN kernels and allocator pools (several times a normal pass), which the first client's
+    request should not pay for."""
+    from synth.rig import SYNTHTOWN_CALIBRATION
+
+    rng = np.random.default_rng(0)
+    points = np.concatenate([rng.uniform(-40, 40, (4096, 3)), rng.uniform(0, 1, (4096, 1))], axis=1)
+    image = rng.integers(0, 255, (240, 320, 3), dtype=np.uint8)
+    embedder.embed([image], [points.astype(np.float32)], [SYNTHTOWN_CALIBRATION])
+
+
 def _serve(conn: Connection, checkpoint: str | None, device: str, torch_threads: int) -> None:
     """Worker process main: load the model, then answer ("embed", frames) until the pipe closes."""
     _keep_freed_memory()
@@ -68,6 +80,7 @@ def _serve(conn: Connection, checkpoint: str | None, device: str, torch_threads:
     except Exception as err:  # reported to the service, which stays not-ready and says why
         conn.send(("error", f"{type(err).__name__}: {err}"))
         return
+    _warm_up(embedder)
     conn.send(("ready", {"checkpoint_sha256": embedder.checkpoint_sha256}))
     while True:
         try:

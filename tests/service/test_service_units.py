@@ -123,7 +123,9 @@ def test_non_finite_rows_are_dropped():
     np.testing.assert_array_equal(points[3], cloud[4])
 
 
-def _marker_queue(max_batch: int, max_wait_ms: float, sizes: list[int], prepare_s: float = 0.0):
+def _marker_queue(
+    max_batch: int, max_wait_ms: float, sizes: list[int], prepare_s: float = 0.0, workers: int = 1
+):
     """An InferenceQueue whose 'descriptor' of a frame is its marker value (points[0, 0])."""
 
     def prepare(image, points, calib):
@@ -138,6 +140,7 @@ def _marker_queue(max_batch: int, max_wait_ms: float, sizes: list[int], prepare_
         None,
         max_batch=max_batch,
         max_wait_ms=max_wait_ms,
+        workers=workers,
         prepare=prepare,
         embed_prepared=embed_prepared,
         prepare_executor=ThreadPoolExecutor(8),
@@ -162,6 +165,19 @@ def test_micro_batching_collects_concurrent_requests():
         queue.stop()
     assert sizes == [8]  # the worker waited for the frames still being prepared
     assert [r[0] for r in results] == [float(i) for i in range(8)]  # each caller gets its own row
+
+
+def test_idle_workers_share_a_batch_request():
+    """8 frames with 2 idle workers: two forward passes side by side, not one of 8 and an idle core."""
+    sizes: list[int] = []
+    queue = _marker_queue(max_batch=8, max_wait_ms=2000, sizes=sizes, prepare_s=0.05, workers=2)
+    queue.start()
+    try:
+        results = asyncio.run(queue.embed_many([_frame(float(i)) for i in range(8)]))
+    finally:
+        queue.stop()
+    assert [r[0] for r in results] == [float(i) for i in range(8)]
+    assert sum(sizes) == 8 and len(sizes) >= 2, sizes
 
 
 def test_lone_frame_is_not_held_for_company():
