@@ -43,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--queries",
         type=int,
-        default=24,
+        default=64,  # ~2.5 s at one client: shorter runs moved the 16-vs-1 ratio by ~0.1
         help=f"queries per client count level (at least {_PER_CLIENT} per client)",
     )
     parser.add_argument("--frames", type=int, default=32, help="database frames to enroll")
@@ -262,9 +262,11 @@ def run(args: argparse.Namespace) -> dict:
         ]
         try:
             runs = []
-            for (size, threads, workers, processes), server in zip(variants, servers, strict=True):
+            for server in servers:  # all loaded before any is measured: loading takes both cores
                 with PRFusionClient(server.url, server.token, timeout=300) as client:
                     client.wait_ready(timeout=300)
+            for (size, threads, workers, processes), server in zip(variants, servers, strict=True):
+                with PRFusionClient(server.url, server.token, timeout=300) as client:
                     info = client.info()
                     enroll = measure_enroll(client, db_frames, metas, args.batch)
                 measure_queries(server.url, server.token, query_frames[:2], 1, 2)  # warm-up
