@@ -268,8 +268,9 @@ def run(args: argparse.Namespace) -> dict:
             for (size, threads, workers, processes), server in zip(variants, servers, strict=True):
                 with PRFusionClient(server.url, server.token, timeout=300) as client:
                     info = client.info()
+                    warm = [dict(m, place_id=f"warm-up-{i}", section="warm-up") for i, m in enumerate(metas)]
+                    measure_enroll(client, db_frames[: args.batch], warm[: args.batch], args.batch)
                     enroll = measure_enroll(client, db_frames, metas, args.batch)
-                measure_queries(server.url, server.token, query_frames[:2], 1, 2)  # warm-up
                 runs.append(
                     {
                         "micro_batch": size,
@@ -283,6 +284,9 @@ def run(args: argparse.Namespace) -> dict:
             for clients in tqdm(levels, desc="query levels", file=sys.stderr):
                 for result, server in zip(runs, servers, strict=True):
                     total = max(args.queries, _PER_CLIENT * clients)
+                    # Unmeasured warm-up at this concurrency: a server idle while the others were measured
+                    # has had cold pages reclaimed (this VM's kernel pages idle memory out within seconds).
+                    measure_queries(server.url, server.token, query_frames, clients, 2 * clients)
                     frames_before, passes_before = batch_counters(server.url)
                     cpu_before = server.cpu_seconds()
                     level = measure_queries(server.url, server.token, query_frames, clients, total)
