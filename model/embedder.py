@@ -43,8 +43,9 @@ class Embedder:
         self.descriptor_dim: int = int(model.descriptor_dim)
         self.checkpoint_sha256: str = checkpoint_sha256
         self.uses_calibration: bool = uses_calibration(config)
-        # Forward passes of at most 8 frames: per-frame network cost is lowest there on the 2-core CPU
-        # (13.5 ms at 8 against 14.5 at 16 and 19.1 at 1, prfusion++, 2 threads; docs/MODEL.md § Speed).
+        # Forward passes of at most 8 frames: per-frame network cost is near its lowest from 2 to 8 on the
+        # 2-core CPU and rises beyond (prfusion++, 2 threads, ms/frame: 14.1 at 1, 12.0 at 4, 12.6 at 8,
+        # 13.5 at 16; docs/MODEL.md § Speed).
         self.max_batch: int = 8
         self.preprocess_config = PreprocessConfig.from_dict(config["preprocess"])
         self._uses_images = uses_images(config)
