@@ -44,9 +44,9 @@ def _keep_freed_memory() -> None:
     """Let glibc reuse freed blocks instead of returning them to the kernel after every op.
 
     By default a tensor over ~128 kB is its own mmap, unmapped when freed, so each forward pass
-    page-faults its activations in afresh (a 3.8 MB NDM intermediate cost 1.3 ms of faults against
-    0.15 ms reused); keeping up to 256 MB of freed memory per worker costs little (a worker's working
-    set is ~100 MB) and took ~10 % off a batch-1 forward pass.
+    page-faults its activations in afresh (a 3.8 MB tensor: 1.3 ms of faults, 0.15 ms when reused).
+    Keeping up to 256 MB of freed memory per worker costs little next to its ~300 MB and took ~10 %
+    off a batch-1 forward pass when measured (25.6 -> 22.8 ms, before NDM's gather became a product).
     """
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
