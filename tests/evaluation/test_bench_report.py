@@ -60,6 +60,7 @@ def http_record(ratio: float, p50: float) -> dict:
                 "micro_batch": Settings.model_fields["micro_batch_size"].default,
                 "torch_threads": Settings.model_fields["torch_threads"].default,
                 "workers": Settings.model_fields["workers"].default,
+                "worker_processes": Settings.model_fields["inference_processes"].default,
                 "batch_enroll": {"frames_per_s": 25.0},
                 "queries": queries,
                 "throughput_ratio_16_vs_1": ratio,
@@ -212,3 +213,12 @@ def test_record_appends_stamped_rows(tmp_path, monkeypatch, capsys):
     assert rows[0]["command"].startswith("prfusion bench index --places 200") and rows[0]["command"].endswith(
         "--record"
     )
+
+
+def test_records_from_before_worker_processes_read_as_threads(tmp_path):
+    """An old record has no ``worker_processes``: it measured threads, so it is not the default setting."""
+    record = http_record(2.1, 50.0)
+    del record["runs"][0]["worker_processes"]
+    write_jsonl(tmp_path / "http.jsonl", [record])
+    text = bench_report.render_http(tmp_path, -1)
+    assert "| 2 threads | 1 |" in text and "Default server" not in text
