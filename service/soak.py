@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import random
@@ -129,7 +130,15 @@ class ServerProcess:
         raise TimeoutError(f"/readyz not 200 within {timeout:.0f} s; see {self.log_path}")
 
     def rss_bytes(self) -> int:
-        return psutil.Process(self.proc.pid).memory_info().rss if self.alive() else 0
+        """Resident memory of the server and its inference worker processes (a leak may be in either)."""
+        if not self.alive():
+            return 0
+        server = psutil.Process(self.proc.pid)
+        total = 0
+        for process in [server, *server.children(recursive=True)]:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                total += process.memory_info().rss
+        return total
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
