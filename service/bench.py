@@ -11,6 +11,7 @@ encoding.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -135,14 +136,13 @@ class Server:
         processes."""
         import psutil
 
-        server = psutil.Process(self.process.pid)
+        from service.workers import process_tree
+
         total = 0.0
-        for process in [server, *server.children(recursive=True)]:
-            try:
+        for process in process_tree(self.process.pid):
+            with contextlib.suppress(psutil.NoSuchProcess):  # a worker that is being restarted
                 times = process.cpu_times()
-            except psutil.NoSuchProcess:  # a worker that is being restarted
-                continue
-            total += times.user + times.system
+                total += times.user + times.system
         return total
 
     def stop(self) -> None:
@@ -268,8 +268,11 @@ def run(args: argparse.Namespace) -> dict:
             for (size, threads, workers, processes), server in zip(variants, servers, strict=True):
                 with PRFusionClient(server.url, server.token, timeout=300) as client:
                     info = client.info()
-                    warm = [dict(m, place_id=f"warm-up-{i}", section="warm-up") for i, m in enumerate(metas)]
-                    measure_enroll(client, db_frames[: args.batch], warm[: args.batch], args.batch)
+                    warm = [
+                        dict(m, place_id=f"warm-up-{i}", section="warm-up")
+                        for i, m in enumerate(metas[: args.batch])
+                    ]
+                    measure_enroll(client, db_frames[: args.batch], warm, args.batch)
                     enroll = measure_enroll(client, db_frames, metas, args.batch)
                 runs.append(
                     {

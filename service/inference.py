@@ -83,9 +83,8 @@ class InferenceQueue:
         self._on_batch = on_batch
         self._started = False
         self._preparing = 0  # frames admitted by embed/embed_many whose preprocessing has not finished
-        self._preparing_lock = threading.Lock()
         self._idle = 0  # workers waiting for a first item
-        self._idle_lock = threading.Lock()
+        self._counts_lock = threading.Lock()  # guards both counts
 
     def start(self) -> None:
         if not self._started:
@@ -117,7 +116,7 @@ class InferenceQueue:
 
     def _announce(self, frames: int) -> None:
         """Count frames whose preparation is under way (negative: they were queued or failed)."""
-        with self._preparing_lock:
+        with self._counts_lock:
             self._preparing += frames
 
     async def _embed_announced(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None):
@@ -153,7 +152,7 @@ class InferenceQueue:
         is queued or announced while other workers wait idle. One forward pass of 8 frames on one
         core is slower than two of 4 on two (a CPU pass costs nearly the same per frame at any batch
         size), so a batch request of 8 frames is split 4 + 4 instead of leaving a worker idle."""
-        with self._idle_lock:
+        with self._counts_lock:
             idle = self._idle
         if idle == 0:
             return self.max_batch
@@ -182,10 +181,10 @@ class InferenceQueue:
 
     def _run(self, run_batch: Callable[[Sequence[Any]], np.ndarray]) -> None:
         while True:
-            with self._idle_lock:
+            with self._counts_lock:
                 self._idle += 1
             first = self._queue.get()
-            with self._idle_lock:
+            with self._counts_lock:
                 self._idle -= 1
             if first is None:
                 return

@@ -30,6 +30,8 @@ import numpy as np
 import psutil
 from tqdm import tqdm
 
+from service.workers import process_tree
+
 REPO = Path(__file__).resolve().parents[1]
 SOAK_TOKEN = "soak-admin-token-0123456789"
 SECTION = "soak"
@@ -133,9 +135,8 @@ class ServerProcess:
         """Resident memory of the server and its inference worker processes (a leak may be in either)."""
         if not self.alive():
             return 0
-        server = psutil.Process(self.proc.pid)
         total = 0
-        for process in [server, *server.children(recursive=True)]:
+        for process in process_tree(self.proc.pid):
             with contextlib.suppress(psutil.NoSuchProcess):
                 total += process.memory_info().rss
         return total

@@ -24,9 +24,10 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -146,25 +147,23 @@ class ModelProcess:
         child_conn.close()  # only the worker holds its end: its recv ends when we go
         self._process, self._conn = process, conn
         if not conn.poll(self.start_timeout_s):
-            self.close()
-            raise WorkerError(f"{self.name} did not load the model within {self.start_timeout_s:.0f} s")
+            self._fail_start(f"did not load the model within {self.start_timeout_s:.0f} s")
         try:
             status, info = conn.recv()
         except EOFError:
             process.join(5)
-            code = process.exitcode
-            self.close()
-            raise WorkerError(f"{self.name} exited while loading the model (exit code {code})") from None
+            self._fail_start(f"exited while loading the model (exit code {process.exitcode})")
         if status != "ready":
-            self.close()
-            raise WorkerError(f"{self.name} could not load the model: {info}")
+            self._fail_start(f"could not load the model: {info}")
         if info["checkpoint_sha256"] != self.checkpoint_sha256:
-            self.close()
-            raise WorkerError(
-                f"{self.name} loaded another checkpoint than the service "
-                f"({info['checkpoint_sha256'][:12]} vs {self.checkpoint_sha256[:12]}): "
-                "was the file replaced while starting?"
+            self._fail_start(
+                f"loaded another checkpoint than the service ({info['checkpoint_sha256'][:12]} vs "
+                f"{self.checkpoint_sha256[:12]}): was the file replaced while starting?"
             )
+
+    def _fail_start(self, why: str) -> NoReturn:
+        self.close()
+        raise WorkerError(f"{self.name} {why}")
 
     def embed(self, frames: Sequence[Frame]) -> np.ndarray:
         """(len(frames), D) descriptors. A dead worker is restarted first. A worker that dies with the
@@ -234,21 +233,20 @@ def start_model_processes(
         )
         for i in range(count)
     ]
-    errors: list[BaseException] = []
-
-    def start(worker: ModelProcess) -> None:
-        try:
-            worker.start()
-        except BaseException as err:  # re-raised below, once every start has ended
-            errors.append(err)
-
-    threads = [threading.Thread(target=start, args=(w,), name=f"start-{w.name}") for w in workers]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
+    with ThreadPoolExecutor(max_workers=count, thread_name_prefix="prfusion-model-start") as pool:
+        starts = [pool.submit(worker.start) for worker in workers]
+    errors = [start.exception() for start in starts if start.exception() is not None]
     if errors:
         for worker in workers:
             worker.close()
         raise errors[0]
     return workers
+
+
+def process_tree(pid: int) -> list[Any]:
+    """The psutil processes of a server and its inference workers, for whole-service CPU / memory
+    figures (a worker's share would be missed by the server's own counters)."""
+    import psutil
+
+    server = psutil.Process(pid)
+    return [server, *server.children(recursive=True)]
