@@ -45,7 +45,7 @@ class Settings(BaseSettings):
     # Two inference workers of one torch thread each, each a process with its own copy of the model:
     # on the 2-core reference box two forward passes run side by side under load, while a lone client
     # keeps the one-thread latency (docs/BENCHMARKS.md, HTTP). Threads of one process (processes
-    # off) share a GIL, which a forward pass of many small ops mostly holds: 1.4x, not 2x.
+    # off) share a GIL with each other and the HTTP side: 41-44 against 49-54 queries/s at 16 clients.
     # 0 torch threads: all cores, shared among the workers.
     workers: int = Field(2, ge=1, le=8)  # inference workers (micro-batching threads, one process each)
     inference_processes: bool = True  # False: the workers are threads sharing this process's model

@@ -2,11 +2,11 @@
 parallel.
 
 A forward pass of PRFusion++ is ~2 000 small torch ops, and torch holds Python's GIL while it
-dispatches each of them: two inference *threads* of one process measured 1.38x the throughput of
-one (55.8 against 40.5 frames/s, batch 1, one torch thread each), not 2x, because most of a pass
-is GIL-held dispatch. Each worker here is a spawned process with its own interpreter and model;
-the service's micro-batching threads hand it decoded frames over a pipe (~1 MB a frame, well under
-a millisecond) and get descriptors back. Preprocessing runs in the worker too, next to the model.
+dispatches each of them; in the server the HTTP side (event loop, upload parsing, decoding, search)
+needs the same GIL. With inference threads, 16 clients got 41-44 queries/s on the 2-core box; with
+one process per worker 49-54 (docs/BENCHMARKS.md, HTTP). Each worker here is a spawned process
+with its own interpreter and model; the service's micro-batching threads hand it decoded frames
+over a pipe (~1 MB a frame) and get descriptors back. Preprocessing runs in the worker too, next to the model.
 
 A worker that dies (killed, out of memory) is started again and given the batch it held once more;
 a batch that kills it twice fails with an error. A worker whose service died finds its pipe closed
@@ -58,8 +58,8 @@ def _keep_freed_memory() -> None:
 
 def _warm_up(embedder: Any) -> None:
     """One throw-away forward pass before reporting ready: the first pass of a fresh process sets up
-    oneDNN kernels and allocator pools (several times a normal pass), which the first client's
-    request should not pay for."""
+    oneDNN kernels and allocator pools (42 against 26 ms at batch 1 when measured), which the first
+    client's request should not pay for."""
     from synth.rig import SYNTHTOWN_CALIBRATION
 
     rng = np.random.default_rng(0)
