@@ -27,7 +27,7 @@ def _conv_block(c_in: int, c_out: int, stride: int) -> nn.Sequential:
 class ImageBackbone(nn.Module):
     """Three stride-2 stages (stride 8), each conv-stride-2 then conv; returns B×(h·w)×c and (h, w)."""
 
-    def __init__(self, widths: list[int]):
+    def __init__(self, widths: list[int], out_norm: bool = False):
         super().__init__()
         layers: list[nn.Module] = []
         c_in = 3
@@ -36,9 +36,10 @@ class ImageBackbone(nn.Module):
             c_in = c_out
         self.body = nn.Sequential(*layers)
         self.proj = nn.Conv2d(c_in, c_in, 1)
+        self.out_norm = nn.BatchNorm2d(c_in) if out_norm else nn.Identity()
 
     def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int]]:
-        fmap = self.proj(self.body(images))
+        fmap = self.out_norm(self.proj(self.body(images)))
         h, w = fmap.shape[-2:]
         return fmap.flatten(2).transpose(1, 2).contiguous(), (h, w)
 

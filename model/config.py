@@ -50,7 +50,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "max_points": 16384,
         "max_tokens_3d": 384,
     },
-    "image_backbone": {"widths": [32, 64, 128]},
+    "image_backbone": {"widths": [32, 64, 128], "out_norm": False},
     "point_backbone": {"point_width": 48, "voxel_width": 96, "knn": 8, "message_layers": 2},
     "attention": {
         "heads": 4,
@@ -73,12 +73,24 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "gfm_merge": "context",
     # True: the descriptor is f_GFM || GeM(F2D) || GeM(F3D) as in the paper; False drops f_GFM (experiment).
     "descriptor_gfm": True,
+    # True: the last layer of every fusion residual branch (GFM / LFM attention outputs and MLPs, NDM's W_X)
+    # starts at zero, so an untrained fusion network equals late fusion plus f_GFM and the fusion modules
+    # learn only what they add to the per-modality features.
+    "fusion_zero_init": True,
+    # True: each pooled block (2D / 3D GeM) goes through its own linear layer before concatenation.
+    "descriptor_fc": False,
     "lfm_window": [1, 1],
     "diffusion": {"k": 25, "solver": "rk4", "steps": 1, "key_dim": 32},
 }
 
 # Keys added after checkpoints were shipped, with the behaviour those checkpoints were trained with.
-LEGACY_DEFAULTS: dict[str, Any] = {"gfm_gate": False, "gfm_merge": "add", "descriptor_gfm": True}
+LEGACY_DEFAULTS: dict[str, Any] = {
+    "gfm_gate": False,
+    "gfm_merge": "add",
+    "descriptor_gfm": True,
+    "descriptor_fc": False,
+    "fusion_zero_init": False,
+}
 
 _HEADS = ("fusion", "late", "image", "points")
 _METRICS = ("ode", "direct", "ones")

@@ -41,11 +41,13 @@ class PlaceNet(nn.Module):
         self.preprocess_config = PreprocessConfig.from_dict(config["preprocess"])
         self.descriptor_dim = descriptor_dim(config)
         if uses_images(config):
-            self.image_backbone = ImageBackbone(config["image_backbone"]["widths"])
+            self.image_backbone = ImageBackbone(**config["image_backbone"])
             self.gem_2d = GeM()
+            self.fc_2d = nn.Linear(c, c) if config["descriptor_fc"] else nn.Identity()
         if uses_points(config):
             self.point_backbone = PointBackbone(c, **config["point_backbone"])
             self.gem_3d = GeM()
+            self.fc_3d = nn.Linear(c, c) if config["descriptor_fc"] else nn.Identity()
         self.gfm_in = self.gfm_out = self.lfm = self.ndm = None
         if self.head == "fusion":
             att = config["attention"]
@@ -60,6 +62,22 @@ class PlaceNet(nn.Module):
             if config["ndm"]:
                 nd = config["diffusion"]
                 self.ndm = NeuralDiffusion(c, nd["k"], nd["key_dim"], nd["solver"], nd["steps"])
+            if config["fusion_zero_init"]:
+                self._zero_fusion_branches()
+
+    def _zero_fusion_branches(self) -> None:
+        """Zero the last layer of each fusion residual branch: at initialisation every fusion module is
+        the identity on F2D / F3D (config ``fusion_zero_init``)."""
+        last_layers = []
+        for fusion in (self.gfm_in, self.gfm_out, self.lfm):
+            if fusion is not None:
+                last_layers += [fusion.attention.out, fusion.mlp_2d.fc2, fusion.mlp_3d.fc2]
+        if self.ndm is not None:
+            last_layers.append(self.ndm.w_x)
+        for layer in last_layers:
+            nn.init.zeros_(layer.weight)
+            if layer.bias is not None:
+                nn.init.zeros_(layer.bias)
 
     def forward(self, batch: Batch) -> torch.Tensor:
         parts: list[torch.Tensor] = []
@@ -78,9 +96,9 @@ class PlaceNet(nn.Module):
                 if self.config["descriptor_gfm"]:
                     parts.append(f_gfm)
         if f2d is not None:
-            parts.append(self.gem_2d(f2d))
+            parts.append(self.fc_2d(self.gem_2d(f2d)))
         if f3d is not None:
-            parts.append(self.gem_3d(f3d, mask))
+            parts.append(self.fc_3d(self.gem_3d(f3d, mask)))
         descriptor = torch.cat(parts, dim=1)
         if self.config["normalize_descriptor"]:
             descriptor = F.normalize(descriptor, dim=1)

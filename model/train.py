@@ -35,10 +35,12 @@ from synth.readers.synthtown import read_synthtown
 
 TRAIN_DEFAULTS = {
     "train_seeds": [1001, 1002, 1003, 1004, 1005, 1006],
-    "val_seed": 2001,
+    # 120 frames (a 300 m route): with the 25 m threshold a random guess scores ~16 % R@1 here; on the
+    # 40-frame town 2001 used before it scored ~43 % and every LiDAR model saturated at 100.
+    "val_seed": 2002,
     "eval_seeds": [3001, 3002],  # reserved for evaluation: recorded so nobody trains on them; never loaded
     "frames": 80,
-    "val_frames": 40,
+    "val_frames": 120,
     "epochs": 5,
     "steps_per_epoch": 60,
     "pairs": 8,

@@ -12,6 +12,9 @@ TINY = {
     "diffusion": {"k": 5, "key_dim": 8},
     "gfm_tokens_2d": 4,
     "gfm_tokens_3d": 4,
+    # Untrained stand-ins: with the default zero-initialised fusion branches every fusion module would
+    # start as the identity, and the tests of what LFM / GFM / NDM do would see nothing.
+    "fusion_zero_init": False,
 }
 
 

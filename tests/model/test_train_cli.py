@@ -4,7 +4,7 @@ import pytest
 
 from model.bench import cost_ratios
 from model.config import load_config
-from model.train import add_arguments, training_settings
+from model.train import TRAIN_DEFAULTS, add_arguments, training_settings
 
 
 def _args(*argv):
@@ -23,7 +23,7 @@ def test_training_on_an_evaluation_town_is_refused():
     with pytest.raises(ValueError, match="validation/evaluation"):
         training_settings(load_config("prfusion++"), _args("--train-seeds", "1001,3001"))
     with pytest.raises(ValueError, match="validation/evaluation"):
-        training_settings(load_config("prfusion++"), _args("--train-seeds", "2001"))
+        training_settings(load_config("prfusion++"), _args("--train-seeds", str(TRAIN_DEFAULTS["val_seed"])))
 
 
 def test_cost_ratios_against_late_fusion():

@@ -1,0 +1,79 @@
+"""PlaceNet assembly: zero-initialised fusion branches and the experimental descriptor switches."""
+
+import torch
+from model_testdata import TINY, synthetic_frame
+
+from model.batch import collate
+from model.config import load_config
+from model.network import PlaceNet
+from model.preprocess import prepare_frame
+from synth.rig import SYNTHTOWN_CALIBRATION
+
+
+def _net(variant: str, **overrides) -> PlaceNet:
+    torch.manual_seed(0)
+    config = load_config(variant, {**TINY, "normalize_descriptor": False, **overrides})
+    return PlaceNet(config).eval()
+
+
+def _batch(net: PlaceNet):
+    frames = [synthetic_frame(s) for s in range(2)]
+    pre = net.preprocess_config
+    return collate([prepare_frame(img, pts, SYNTHTOWN_CALIBRATION, pre) for img, pts in frames])
+
+
+def _with_backbones_of(target: PlaceNet, source: PlaceNet) -> PlaceNet:
+    shared = {
+        k: v
+        for k, v in source.state_dict().items()
+        if k.split(".")[0] in ("image_backbone", "point_backbone", "gem_2d", "gem_3d")
+    }
+    target.load_state_dict(shared, strict=False)
+    return target
+
+
+def test_zero_initialised_fusion_starts_as_late_fusion():
+    """With fusion_zero_init every GFM / LFM / NDM branch is the identity at initialisation: the 2D and
+    3D blocks of an untrained PRFusion++ equal late fusion's with the same backbones."""
+    late = _net("late-fusion")
+    batch = _batch(late)
+    with torch.no_grad():
+        expected = late(batch)
+        zero = _with_backbones_of(_net("prfusion++", fusion_zero_init=True), late)
+        active = _with_backbones_of(_net("prfusion++", fusion_zero_init=False), late)
+        c = TINY["channels"]
+        assert torch.allclose(zero(batch)[:, c:], expected, atol=1e-6)
+        assert not torch.allclose(active(batch)[:, c:], expected, atol=1e-3)
+
+
+def test_zero_initialised_fusion_branches_still_learn():
+    """Zero last layers are not dead: a few optimiser steps move every one of them (the first GFM's
+    attention output only once the MLPs behind it have left zero)."""
+    net = _net("prfusion++", fusion_zero_init=True).train()
+    layers = [net.ndm.w_x] + [
+        layer
+        for module in (net.gfm_in, net.gfm_out, net.lfm)
+        for layer in (module.attention.out, module.mlp_2d.fc2, module.mlp_3d.fc2)
+    ]
+    assert all(float(layer.weight.detach().abs().sum()) == 0.0 for layer in layers)
+    optimizer = torch.optim.SGD(net.parameters(), lr=0.1)
+    batch = _batch(net)
+    for _ in range(3):
+        optimizer.zero_grad()
+        net(batch).pow(2).sum().backward()
+        optimizer.step()
+    assert all(float(layer.weight.detach().abs().sum()) > 0.0 for layer in layers)
+
+
+def test_descriptor_fc_and_image_out_norm_switches_add_their_layers():
+    plain = _net("late-fusion")
+    switched = _net(
+        "late-fusion", descriptor_fc=True, image_backbone={**TINY["image_backbone"], "out_norm": True}
+    )
+    assert isinstance(switched.fc_2d, torch.nn.Linear) and isinstance(switched.fc_3d, torch.nn.Linear)
+    assert isinstance(switched.image_backbone.out_norm, torch.nn.BatchNorm2d)
+    assert isinstance(plain.fc_2d, torch.nn.Identity)
+    assert isinstance(plain.image_backbone.out_norm, torch.nn.Identity)
+    batch = _batch(plain)
+    with torch.no_grad():
+        assert switched(batch).shape == plain(batch).shape
