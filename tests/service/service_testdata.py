@@ -29,6 +29,8 @@ TINY_MODEL = {
     "gfm_tokens_2d": 8,
     "gfm_tokens_3d": 8,
     "diffusion": {"k": 8, "steps": 1, "key_dim": 16},
+    # Untrained stand-in whose fusion modules act from the start (zero-initialised they are the identity).
+    "fusion_zero_init": False,
 }
 
 
