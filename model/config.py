@@ -76,7 +76,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
     # True: the last layer of every fusion residual branch (GFM / LFM attention outputs and MLPs, NDM's W_X)
     # starts at zero, so an untrained fusion network equals late fusion plus f_GFM and the fusion modules
     # learn only what they add to the per-modality features.
-    "fusion_zero_init": True,
+    "fusion_zero_init": False,
     # True: each pooled block (2D / 3D GeM) goes through its own linear layer before concatenation.
     "descriptor_fc": False,
     "lfm_window": [1, 1],

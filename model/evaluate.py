@@ -18,7 +18,7 @@ import torch
 from tqdm import tqdm
 
 from model.embedder import Embedder
-from model.network import descriptor_blocks as network_blocks
+from model.network import block_columns
 from model.recall import one_percent_n, recall_at_n
 from synth.frame import CONDITIONS, Dataset
 from synth.readers.synthtown import read_synthtown
@@ -33,8 +33,7 @@ def embed_run(embedder: Embedder, run, use_calib: bool) -> tuple[np.ndarray, np.
 
 def descriptor_blocks(embedder: Embedder) -> dict[str, slice]:
     """Named column ranges of the descriptor: its f_GFM / 2D / 3D GeM blocks (model.network)."""
-    c = embedder.config["channels"]
-    return {name: slice(i * c, (i + 1) * c) for i, name in enumerate(network_blocks(embedder.config))}
+    return block_columns(embedder.config)
 
 
 def evaluate(embedder: Embedder, dataset: Dataset, use_calib: bool = True, blocks: bool = False) -> dict:

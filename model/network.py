@@ -28,6 +28,12 @@ def descriptor_blocks(config: dict) -> tuple[str, ...]:
     return ("f_gfm", "2d", "3d") if gfm else ("2d", "3d")
 
 
+def block_columns(config: dict) -> dict[str, slice]:
+    """Column range of each named descriptor block."""
+    c = config["channels"]
+    return {name: slice(i * c, (i + 1) * c) for i, name in enumerate(descriptor_blocks(config))}
+
+
 def descriptor_dim(config: dict) -> int:
     return config["channels"] * len(descriptor_blocks(config))
 

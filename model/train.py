@@ -28,7 +28,7 @@ from model.checkpoint import save_checkpoint
 from model.config import load_config, uses_calibration
 from model.data import REPO_ROOT, PairSampler, TownFrames, ensure_town
 from model.losses import batch_hard_triplet_loss
-from model.network import PlaceNet
+from model.network import PlaceNet, block_columns
 from model.preprocess import PreprocessConfig, prepare_frame
 from model.recall import recall_at_n
 from synth.readers.synthtown import read_synthtown
@@ -50,6 +50,10 @@ TRAIN_DEFAULTS = {
     "positive_m": 10.0,
     "negative_m": 50.0,
     "calib_dropout": 0.1,
+    # Weight of an extra batch-hard triplet loss on each modality block (2D, 3D GeM) of a multi-block
+    # descriptor, L2-normalised on its own (MinkLoc++'s per-modality losses). 0 = the fused loss only,
+    # with which the image block of every fused model here died (GeM inputs all negative).
+    "block_loss_weight": 0.0,
     "seed": 0,
 }
 
@@ -121,6 +125,18 @@ def town_recall(model: PlaceNet, town: TownFrames, calibrated: bool) -> dict:
     return {"r1": per_run, "ar1": float(np.mean(list(per_run.values()))) if per_run else float("nan")}
 
 
+def block_losses(descriptors: torch.Tensor, xy: torch.Tensor, blocks: list[slice], s: dict) -> torch.Tensor:
+    """``block_loss_weight`` x the batch-hard triplet loss of each modality block on its own (none for a
+    one-block descriptor, whose block loss is the main loss)."""
+    if s["block_loss_weight"] == 0.0 or len(blocks) < 2:
+        return descriptors.new_zeros(())
+    total = descriptors.new_zeros(())
+    for cols in blocks:
+        block = torch.nn.functional.normalize(descriptors[:, cols], dim=1)
+        total = total + batch_hard_triplet_loss(block, xy, s["margin"], s["positive_m"], s["negative_m"]).loss
+    return s["block_loss_weight"] * total
+
+
 def load_town(seed: int, frames: int) -> TownFrames:
     return TownFrames.load(read_synthtown(ensure_town(seed, frames)))
 
@@ -150,6 +166,7 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
     samplers = [PairSampler(t, settings["positive_m"], settings["negative_m"]) for t in towns]
     val_town = load_town(settings["val_seed"], settings["val_frames"])
     calibrated = uses_calibration(config)
+    modality_blocks = [cols for name, cols in block_columns(config).items() if name in ("2d", "3d")]
     pre = model.preprocess_config
     started = time.time()
     meta: dict = {}
@@ -164,11 +181,13 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
             batch, xy = make_batch(
                 towns[t], samplers[t].sample(settings["pairs"], rng), pre, calibrated, settings, rng
             )
+            descriptors = model(batch)
             stats = batch_hard_triplet_loss(
-                model(batch), xy, settings["margin"], settings["positive_m"], settings["negative_m"]
+                descriptors, xy, settings["margin"], settings["positive_m"], settings["negative_m"]
             )
+            loss = stats.loss + block_losses(descriptors, xy, modality_blocks, settings)
             optimizer.zero_grad(set_to_none=True)
-            stats.loss.backward()
+            loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             optimizer.step()
             schedule.step()

@@ -93,3 +93,26 @@ def test_image_augmentation_changes_pixels_keeps_shape():
     image = np.full((24, 32, 3), 128, np.uint8)
     out = augment_image(image, np.random.default_rng(0))
     assert out.shape == image.shape and out.dtype == np.uint8 and not np.array_equal(out, image)
+
+
+def test_block_losses_score_each_modality_block_on_its_own():
+    from model.train import TRAIN_DEFAULTS, block_losses
+
+    torch.manual_seed(0)
+    xy = torch.tensor([[0.0, 0.0], [3.0, 0.0], [100.0, 0.0], [103.0, 0.0]])
+    desc = torch.randn(4, 8)
+    blocks = [slice(0, 4), slice(4, 8)]
+    off = {**TRAIN_DEFAULTS, "block_loss_weight": 0.0}
+    on = {**TRAIN_DEFAULTS, "block_loss_weight": 0.5}
+    assert float(block_losses(desc, xy, blocks, off)) == 0.0
+    assert float(block_losses(desc, xy, blocks[:1], on)) == 0.0  # one block: the main loss already
+    expected = sum(
+        float(batch_hard_triplet_loss(torch.nn.functional.normalize(desc[:, b], dim=1), xy).loss)
+        for b in blocks
+    )
+    assert expected > 0.0
+    assert float(block_losses(desc, xy, blocks, on)) == pytest.approx(0.5 * expected)
+    # Scaling one block (as the fused descriptor's weighting does) leaves its own loss unchanged.
+    scaled = desc.clone()
+    scaled[:, :4] *= 0.01
+    assert float(block_losses(scaled, xy, blocks, on)) == pytest.approx(0.5 * expected, rel=1e-5)
