@@ -50,7 +50,7 @@ def evaluate(embedder: Embedder, dataset: Dataset, use_calib: bool = True, block
         if n_valid:
             per_condition[run.condition] = round(float(curve[0]), 1)
             r1_pct.append(float(curve[n1 - 1]))
-    block_ar1 = {}
+    block_ar1, block_norm = {}, {}
     if blocks:
         for name, cols in descriptor_blocks(embedder).items():
             r1 = [
@@ -58,8 +58,10 @@ def evaluate(embedder: Embedder, dataset: Dataset, use_calib: bool = True, block
                 for q, xy in queries
             ]
             block_ar1[name] = round(float(np.mean(r1)), 1)
+            # The block's share of the (unit) descriptor: ~0 means the network switched that block off.
+            block_norm[name] = round(float(np.linalg.norm(db_desc[:, cols], axis=1).mean()), 3)
     return {
-        **({"block_ar1": block_ar1} if blocks else {}),
+        **({"block_ar1": block_ar1, "block_norm": block_norm} if blocks else {}),
         "variant": embedder.variant,
         "checkpoint_sha256": embedder.checkpoint_sha256,
         "calibration": use_calib,
@@ -105,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         if r.get("block_ar1"):
             print(f"{r['variant']}: AR@1 of each descriptor block alone: {r['block_ar1']}")
+            print(f"{r['variant']}: mean norm of each block in the database descriptors: {r['block_norm']}")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps({"dataset": str(args.dataset), "rows": rows}, indent=2) + "\n")

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -126,3 +128,24 @@ def test_descriptor_blocks_tile_the_descriptor(variant, blocks, tmp_path):
     assert list(found) == blocks
     covered = np.concatenate([np.arange(emb.descriptor_dim)[s] for s in found.values()])
     assert covered.tolist() == list(range(emb.descriptor_dim))
+
+
+def test_offline_evaluation_reports_each_block(tmp_path):
+    """`python -m model.evaluate --blocks`: AR@1 and the share of the unit descriptor of every block."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "evaluation"))
+    from evaluation_testdata import write_tiny_dataset
+
+    from model.evaluate import evaluate
+    from synth.readers.synthtown import read_synthtown
+
+    init_checkpoint(tmp_path / "lf.pt", "late-fusion", TINY, seed=1)
+    dataset = read_synthtown(write_tiny_dataset(tmp_path / "town"))
+    row = evaluate(Embedder.load(tmp_path / "lf.pt"), dataset, blocks=True)
+    assert set(row["block_ar1"]) == set(row["block_norm"]) == {"2d", "3d"}
+    assert all(0.0 <= v <= 100.0 for v in row["block_ar1"].values())
+    norms = np.array(list(row["block_norm"].values()))
+    assert (
+        np.all((norms > 0) & (norms <= 1.0)) and np.sum(norms**2) <= 1.0 + 5e-3
+    )  # norms rounded to 3 places
