@@ -267,8 +267,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def check_paths(config_arg: str, out: Path) -> None:
+    """Refuse an --out whose JSON sidecar would overwrite the --config file it was trained from."""
+    config_path = Path(config_arg)
+    sidecar = out.with_suffix(".json")
+    if config_path.suffix == ".json" and config_path.resolve() == sidecar.resolve():
+        raise ValueError(
+            f"--out {out} would write its sidecar over the config {config_path}; "
+            f"name the config differently (e.g. {config_path.with_suffix('.config.json')})"
+        )
+
+
 def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
+    check_paths(args.config, args.out)
     config = load_config(args.config)
     settings = training_settings(config, args)
     command = "prfusion train " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["train"] else " ".join(sys.argv)

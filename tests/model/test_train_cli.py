@@ -30,3 +30,13 @@ def test_cost_ratios_against_late_fusion():
     rows = [{"variant": "late-fusion", "fps_b16": 100.0}, {"variant": "prfusion++", "fps_b16": 40.0}]
     ratios = cost_ratios(rows)
     assert ratios["prfusion++/late-fusion"] == {"here_b16": 0.4, "paper_a100": round(40 / 95, 3)}
+
+
+def test_out_whose_sidecar_would_overwrite_the_config_is_refused(tmp_path):
+    from model.train import check_paths
+
+    config = tmp_path / "exp.json"
+    with pytest.raises(ValueError, match="sidecar over the config"):
+        check_paths(str(config), tmp_path / "exp.pt")
+    check_paths(str(tmp_path / "exp.config.json"), tmp_path / "exp.pt")
+    check_paths("prfusion++", tmp_path / "prfusion++.pt")
