@@ -99,13 +99,25 @@ class TownFrames:
 class PairSampler:
     """Draws anchor/positive index pairs for one town (see module docstring)."""
 
-    def __init__(self, town: TownFrames, positive_m: float = 10.0, negative_m: float = 50.0):
+    def __init__(
+        self,
+        town: TownFrames,
+        positive_m: float = 10.0,
+        negative_m: float = 50.0,
+        conditions: tuple[str, ...] | None = None,
+    ):
+        """``conditions``: draw anchors and positives only from runs of these conditions (a curriculum)."""
         self.town = town
         self.negative_m = negative_m
+        allowed = np.ones(len(town.run_id), dtype=bool)
+        if conditions is not None:
+            allowed = np.array([town.run_conditions[r] in conditions for r in town.run_id], dtype=bool)
         tree = cKDTree(town.xy)
         neighbours = tree.query_ball_point(town.xy, r=positive_m)
         self.positives = [
-            np.array([j for j in near if town.run_id[j] != town.run_id[i]], dtype=np.int64)
+            np.array([j for j in near if town.run_id[j] != town.run_id[i] and allowed[j]], dtype=np.int64)
+            if allowed[i]
+            else np.zeros(0, dtype=np.int64)
             for i, near in enumerate(neighbours)
         ]
         self.anchors = np.array([i for i, p in enumerate(self.positives) if len(p)], dtype=np.int64)

@@ -33,6 +33,8 @@ from model.preprocess import PreprocessConfig, prepare_frame
 from model.recall import recall_at_n
 from synth.readers.synthtown import read_synthtown
 
+DAYLIGHT = ("sun", "overcast", "clouds")
+
 TRAIN_DEFAULTS = {
     "train_seeds": [1001, 1002, 1003, 1004, 1005, 1006],
     # 120 frames (a 300 m route): with the 25 m threshold a random guess scores ~16 % R@1 here; on the
@@ -54,6 +56,9 @@ TRAIN_DEFAULTS = {
     # descriptor, L2-normalised on its own (MinkLoc++'s per-modality losses). 0 = the fused loss only,
     # with which the image block of every fused model here died (GeM inputs all negative).
     "block_loss_weight": 0.0,
+    # Curriculum: for the first N epochs anchors and positives come from daylight runs only (sun, overcast,
+    # clouds). With night / rain / snow pairs from the start the image-only model collapses (loss = margin).
+    "daylight_epochs": 0,
     "seed": 0,
 }
 
@@ -164,6 +169,11 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
 
     towns = [load_town(seed, settings["frames"]) for seed in settings["train_seeds"]]
     samplers = [PairSampler(t, settings["positive_m"], settings["negative_m"]) for t in towns]
+    daylight_samplers = (
+        [PairSampler(t, settings["positive_m"], settings["negative_m"], DAYLIGHT) for t in towns]
+        if settings["daylight_epochs"]
+        else samplers
+    )
     val_town = load_town(settings["val_seed"], settings["val_frames"])
     calibrated = uses_calibration(config)
     modality_blocks = [cols for name, cols in block_columns(config).items() if name in ("2d", "3d")]
@@ -174,12 +184,13 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
         model.train()
         rng = np.random.default_rng([settings["seed"], epoch])
         torch.manual_seed(settings["seed"] * 1000 + epoch)
+        epoch_samplers = daylight_samplers if epoch < settings["daylight_epochs"] else samplers
         losses, active = [], []
         bar = tqdm(range(settings["steps_per_epoch"]), desc=f"{config['variant']} epoch {epoch + 1}")
         for _ in bar:
             t = int(rng.integers(len(towns)))
             batch, xy = make_batch(
-                towns[t], samplers[t].sample(settings["pairs"], rng), pre, calibrated, settings, rng
+                towns[t], epoch_samplers[t].sample(settings["pairs"], rng), pre, calibrated, settings, rng
             )
             descriptors = model(batch)
             stats = batch_hard_triplet_loss(

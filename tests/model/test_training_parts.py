@@ -70,6 +70,19 @@ def test_pair_sampler_pairs_positives_from_another_run():
     assert np.linalg.norm(town.xy[anchors[0]] - town.xy[anchors[1]]) > 50.0
 
 
+def test_pair_sampler_condition_filter_keeps_other_runs_out():
+    """The daylight curriculum: with conditions=("sun", "overcast"), no pair touches the night run."""
+    town = _town()
+    town.run_id = np.array([0, 1, 2, 1, 0, 2])
+    town.run_names, town.run_roles = ["a", "b", "c"], ["database", "query", "query"]
+    town.run_conditions = ["sun", "night", "overcast"]
+    sampler = PairSampler(town, positive_m=10.0, negative_m=50.0, conditions=("sun", "overcast"))
+    assert set(sampler.anchors) == {4, 5}  # frames 0-3 have positives only in the night run
+    idx = sampler.sample(1, np.random.default_rng(0))
+    assert all(town.run_conditions[town.run_id[i]] != "night" for i in idx)
+    assert len(PairSampler(town, positive_m=10.0, negative_m=50.0).anchors) == 6
+
+
 def test_pair_sampler_rejects_town_without_positives():
     town = _town()
     town.run_id[:] = 0
