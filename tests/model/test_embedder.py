@@ -1,5 +1,3 @@
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -132,9 +130,6 @@ def test_descriptor_blocks_tile_the_descriptor(variant, blocks, tmp_path):
 
 def test_offline_evaluation_reports_each_block(tmp_path):
     """`python -m model.evaluate --blocks`: AR@1 and the share of the unit descriptor of every block."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "evaluation"))
     from evaluation_testdata import write_tiny_dataset
 
     from model.evaluate import evaluate
