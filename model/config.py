@@ -79,6 +79,11 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "fusion_zero_init": False,
     # True: each pooled block (2D / 3D GeM) goes through its own linear layer before concatenation.
     "descriptor_fc": False,
+    # None: the descriptor is the concatenated blocks as pooled, so training sets each block's share (and
+    # switched the image block of every fused model off). {"f_gfm": w, "2d": w, "3d": w}: each block is
+    # L2-normalised and scaled by its weight before concatenation, so squared descriptor distances are the
+    # weighted sum of the blocks' own (unit) distances; a block missing from the dict gets weight 0.
+    "block_weights": None,
     "lfm_window": [1, 1],
     "diffusion": {"k": 25, "solver": "rk4", "steps": 1, "key_dim": 32},
 }
@@ -90,6 +95,7 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "descriptor_gfm": True,
     "descriptor_fc": False,
     "fusion_zero_init": False,
+    "block_weights": None,
 }
 
 _HEADS = ("fusion", "late", "image", "points")
@@ -157,6 +163,13 @@ def validate_config(config: dict) -> None:
             )
     if config["gfm_merge"] not in _GFM_MERGES:
         raise ValueError(f"gfm_merge must be one of {_GFM_MERGES}, got {config['gfm_merge']!r}")
+    weights = config["block_weights"]
+    if weights is not None:
+        names = descriptor_blocks(config)
+        if set(weights) - set(names) or any(w < 0 for w in weights.values()):
+            raise ValueError(f"block_weights {weights} must map some of {names} to weights >= 0")
+        if not any(weights.get(n, 0) > 0 for n in names):
+            raise ValueError(f"block_weights {weights} give every block weight 0")
     if config["channels"] % att["heads"]:
         raise ValueError(f"channels {config['channels']} must be divisible by heads {att['heads']}")
     pre = config["preprocess"]
@@ -164,6 +177,15 @@ def validate_config(config: dict) -> None:
         raise ValueError("preprocess.token_voxel_size_m must be >= voxel_size_m")
     if config["image_backbone"]["widths"][-1] != config["channels"]:
         raise ValueError("image_backbone.widths[-1] must equal channels")
+
+
+def descriptor_blocks(config: dict) -> tuple[str, ...]:
+    """The c-wide blocks of the descriptor, in the order ``PlaceNet.forward`` concatenates them."""
+    head = config["head"]
+    if head in ("image", "points"):
+        return ("2d",) if head == "image" else ("3d",)
+    gfm = head == "fusion" and config["gfm"] and config["descriptor_gfm"]
+    return ("f_gfm", "2d", "3d") if gfm else ("2d", "3d")
 
 
 def uses_images(config: dict) -> bool:

@@ -13,19 +13,10 @@ from torch import nn
 
 from model.backbones import ImageBackbone, PointBackbone
 from model.batch import Batch
-from model.config import uses_images, uses_points
+from model.config import descriptor_blocks, uses_images, uses_points
 from model.fusion import GlobalFusion, LocalFusion, NeuralDiffusion
 from model.layers import GeM
 from model.preprocess import PreprocessConfig
-
-
-def descriptor_blocks(config: dict) -> tuple[str, ...]:
-    """The c-wide blocks of the descriptor, in the order ``PlaceNet.forward`` concatenates them."""
-    head = config["head"]
-    if head in ("image", "points"):
-        return ("2d",) if head == "image" else ("3d",)
-    gfm = head == "fusion" and config["gfm"] and config["descriptor_gfm"]
-    return ("f_gfm", "2d", "3d") if gfm else ("2d", "3d")
 
 
 def block_columns(config: dict) -> dict[str, slice]:
@@ -105,6 +96,13 @@ class PlaceNet(nn.Module):
             parts.append(self.fc_2d(self.gem_2d(f2d)))
         if f3d is not None:
             parts.append(self.fc_3d(self.gem_3d(f3d, mask)))
+        weights = self.config["block_weights"]
+        if weights is not None:
+            names = descriptor_blocks(self.config)
+            parts = [
+                weights.get(name, 0.0) * F.normalize(part, dim=1)
+                for name, part in zip(names, parts, strict=True)
+            ]
         descriptor = torch.cat(parts, dim=1)
         if self.config["normalize_descriptor"]:
             descriptor = F.normalize(descriptor, dim=1)

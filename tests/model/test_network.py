@@ -1,5 +1,6 @@
 """PlaceNet assembly: zero-initialised fusion branches and the experimental descriptor switches."""
 
+import pytest
 import torch
 from model_testdata import TINY, synthetic_frame
 
@@ -77,3 +78,29 @@ def test_descriptor_fc_and_image_out_norm_switches_add_their_layers():
     batch = _batch(plain)
     with torch.no_grad():
         assert switched(batch).shape == plain(batch).shape
+
+
+def test_block_weights_make_squared_distance_the_weighted_sum_of_unit_block_distances():
+    """With block_weights each block is unit-normalised and scaled: |a - b|^2 = sum_i w_i^2 |â_i - b̂_i|^2,
+    whatever norm the network gave each block (the same weights as the unweighted net's blocks)."""
+    weights = {"f_gfm": 0.25, "2d": 0.5, "3d": 1.0}
+    plain = _net("prfusion++")
+    weighted = _net("prfusion++", block_weights=weights)
+    weighted.load_state_dict(plain.state_dict())
+    batch = _batch(plain)
+    c = TINY["channels"]
+    with torch.no_grad():
+        raw, out = plain(batch), weighted(batch)
+    expected = 0.0
+    for i, name in enumerate(("f_gfm", "2d", "3d")):
+        block = torch.nn.functional.normalize(raw[:, i * c : (i + 1) * c], dim=1)
+        assert torch.allclose(out[:, i * c : (i + 1) * c].norm(dim=1), torch.full((2,), weights[name]))
+        expected = expected + weights[name] ** 2 * (block[0] - block[1]).pow(2).sum()
+    assert torch.allclose((out[0] - out[1]).pow(2).sum(), expected, atol=1e-5)
+
+
+def test_block_weights_name_only_the_variants_blocks():
+    with pytest.raises(ValueError, match="block_weights"):
+        load_config("late-fusion", {**TINY, "block_weights": {"f_gfm": 1.0}})
+    with pytest.raises(ValueError, match="weight 0"):
+        load_config("points", {**TINY, "block_weights": {"3d": 0.0}})
