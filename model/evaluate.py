@@ -83,9 +83,24 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def town_summary(rows_by_town: dict[str, list[dict]]) -> str:
+    """One row per checkpoint: AR@1 on every town and their mean (the figure to select on when the
+    validation set is several towns)."""
+    towns = list(rows_by_town)
+    head = "| variant | " + " | ".join(towns) + " | mean AR@1 |"
+    lines = [head, "|" + "---|" * (len(towns) + 2)]
+    for i, first in enumerate(rows_by_town[towns[0]]):
+        ar1 = [rows_by_town[t][i]["ar1"] for t in towns]
+        name = first["variant"] + ("" if first["calibration"] else " (no rig)")
+        lines.append(f"| {name} | " + " | ".join(f"{a:.1f}" for a in ar1) + f" | {np.mean(ar1):.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__)
-    parser.add_argument("--dataset", type=Path, required=True, help="held-out SynthTown directory")
+    parser.add_argument(
+        "--dataset", type=Path, nargs="+", required=True, help="held-out SynthTown directories"
+    )
     parser.add_argument("--checkpoints", type=Path, nargs="+", required=True)
     parser.add_argument("--no-rig-too", action="store_true", help="also score LFM variants without a rig")
     parser.add_argument("--out", type=Path, help="write the rows as JSON here")
@@ -93,25 +108,40 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--blocks", action="store_true", help="also score each descriptor block on its own")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    dataset = read_synthtown(args.dataset)
-    rows = []
     started = time.time()
-    for path in args.checkpoints:
-        embedder = Embedder.load(path)
-        rows.append(evaluate(embedder, dataset, blocks=args.blocks))
-        if args.no_rig_too and embedder.uses_calibration:
-            rows.append(evaluate(embedder, dataset, use_calib=False, blocks=args.blocks))
-        print(json.dumps(rows[-1]), file=sys.stderr)
-    table = markdown_table(rows)
-    print(table)
-    for r in rows:
-        if r.get("block_ar1"):
-            print(f"{r['variant']}: AR@1 of each descriptor block alone: {r['block_ar1']}")
-            print(f"{r['variant']}: mean norm of each block in the database descriptors: {r['block_norm']}")
+    embedders = [Embedder.load(path) for path in args.checkpoints]
+    rows_by_town: dict[str, list[dict]] = {}
+    for dataset_dir in args.dataset:
+        dataset = read_synthtown(dataset_dir)
+        rows = []
+        for embedder in embedders:
+            rows.append(evaluate(embedder, dataset, blocks=args.blocks))
+            if args.no_rig_too and embedder.uses_calibration:
+                rows.append(evaluate(embedder, dataset, use_calib=False, blocks=args.blocks))
+            print(json.dumps(rows[-1]), file=sys.stderr)
+        rows_by_town[dataset.name] = rows
+        if len(args.dataset) > 1:
+            print(f"\n{dataset.name}:")
+        print(markdown_table(rows))
+        for r in rows:
+            if r.get("block_ar1"):
+                print(f"{r['variant']}: AR@1 of each descriptor block alone: {r['block_ar1']}")
+                print(
+                    f"{r['variant']}: mean norm of each block in the database descriptors: {r['block_norm']}"
+                )
+    if len(args.dataset) > 1:
+        print("\nAR@1 per town:\n" + town_summary(rows_by_town))
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"dataset": str(args.dataset), "rows": rows}, indent=2) + "\n")
-    print(f"evaluated {len(rows)} rows on {dataset.name} in {time.time() - started:.0f} s", file=sys.stderr)
+        if len(args.dataset) == 1:
+            payload = {"dataset": str(args.dataset[0]), "rows": rows_by_town[dataset.name]}
+        else:
+            payload = {"datasets": [str(d) for d in args.dataset], "rows_by_town": rows_by_town}
+        args.out.write_text(json.dumps(payload, indent=2) + "\n")
+    n = sum(len(r) for r in rows_by_town.values())
+    print(
+        f"evaluated {n} rows on {len(rows_by_town)} town(s) in {time.time() - started:.0f} s", file=sys.stderr
+    )
     return 0
 
 

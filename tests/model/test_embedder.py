@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -144,3 +146,21 @@ def test_offline_evaluation_reports_each_block(tmp_path):
     assert (
         np.all((norms > 0) & (norms <= 1.0)) and np.sum(norms**2) <= 1.0 + 5e-3
     )  # norms rounded to 3 places
+
+
+def test_offline_evaluation_over_several_towns_reports_each_and_the_mean(tmp_path, capsys):
+    """`python -m model.evaluate --dataset A B`: a table per town and AR@1 per town with the mean."""
+    from evaluation_testdata import write_tiny_dataset
+
+    from model.evaluate import main
+
+    init_checkpoint(tmp_path / "pts.pt", "points", TINY, seed=1)
+    towns = [write_tiny_dataset(tmp_path / name) for name in ("town-a", "town-b")]
+    out = tmp_path / "rows.json"
+    args = ["--dataset", *map(str, towns), "--checkpoints", str(tmp_path / "pts.pt"), "--threads", "1"]
+    assert main([*args, "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows_by_town"]
+    assert list(rows) == ["town-a", "town-b"]
+    ar1 = [rows[t][0]["ar1"] for t in rows]
+    summary = capsys.readouterr().out.split("AR@1 per town:")[1]
+    assert f"| points | {ar1[0]:.1f} | {ar1[1]:.1f} | {np.mean(ar1):.2f} |" in summary
