@@ -53,12 +53,13 @@ TRAIN_DEFAULTS = {
     "negative_m": 50.0,
     "calib_dropout": 0.1,
     # Weight of an extra batch-hard triplet loss on each modality block (2D, 3D GeM) of a multi-block
-    # descriptor, L2-normalised on its own (MinkLoc++'s per-modality losses). 0 = the fused loss only,
-    # with which the image block of every fused model here died (GeM inputs all negative).
-    "block_loss_weight": 0.0,
+    # descriptor, L2-normalised on its own (MinkLoc++'s per-modality losses). With the fused loss only (0)
+    # the image block of every fused model here died (GeM inputs all negative): docs/MODEL.md.
+    "block_loss_weight": 0.5,
     # Curriculum: for the first N epochs anchors and positives come from daylight runs only (sun, overcast,
-    # clouds). With night / rain / snow pairs from the start the image-only model collapses (loss = margin).
-    "daylight_epochs": 0,
+    # clouds). With night / rain / snow pairs from the start (0) the image-only model collapsed (loss =
+    # margin, 37 AR@1 on the validation town against 81 with 3 daylight epochs).
+    "daylight_epochs": 3,
     "seed": 0,
 }
 
