@@ -36,15 +36,41 @@ def descriptor_blocks(embedder: Embedder) -> dict[str, slice]:
     return block_columns(embedder.config)
 
 
-def evaluate(embedder: Embedder, dataset: Dataset, use_calib: bool = True, blocks: bool = False) -> dict:
+def weigh_blocks(desc: np.ndarray, columns: dict[str, slice], weights: dict[str, float]) -> np.ndarray:
+    """The descriptors as config ``block_weights`` would make them: each block unit-normalised and scaled
+    by its weight (a block not named gets 0), the whole re-normalised."""
+    out = np.zeros_like(desc)
+    for name, cols in columns.items():
+        block = desc[:, cols]
+        out[:, cols] = (
+            weights.get(name, 0.0) * block / np.maximum(np.linalg.norm(block, axis=1, keepdims=True), 1e-12)
+        )
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
+
+
+def evaluate(
+    embedder: Embedder,
+    dataset: Dataset,
+    use_calib: bool = True,
+    blocks: bool = False,
+    block_weights: dict[str, float] | None = None,
+) -> dict:
     """Per-condition R@1, AR@1, AR@1%; with ``blocks``, also AR@1 of each descriptor block on its own
-    (the same embeddings, columns sliced; a diagnostic of what each block carries)."""
-    db_desc, db_xy = embed_run(embedder, dataset.database_runs[0], use_calib)
+    (the same embeddings, columns sliced; a diagnostic of what each block carries). ``block_weights``
+    re-weighs the blocks of the embeddings after the fact (``weigh_blocks``), to choose weights on a
+    validation set without re-embedding per candidate."""
+    columns = descriptor_blocks(embedder)
+
+    def embed(run):
+        desc, xy = embed_run(embedder, run, use_calib)
+        return (weigh_blocks(desc, columns, block_weights) if block_weights else desc), xy
+
+    db_desc, db_xy = embed(dataset.database_runs[0])
     n1 = one_percent_n(len(db_desc))
     per_condition, r1_pct = {}, []
     queries = []
     for run in dataset.query_runs:
-        q_desc, q_xy = embed_run(embedder, run, use_calib)
+        q_desc, q_xy = embed(run)
         queries.append((q_desc, q_xy))
         curve, n_valid = recall_at_n(db_desc, db_xy, q_desc, q_xy, dataset.positive_threshold_m, 25)
         if n_valid:
@@ -52,7 +78,7 @@ def evaluate(embedder: Embedder, dataset: Dataset, use_calib: bool = True, block
             r1_pct.append(float(curve[n1 - 1]))
     block_ar1, block_norm = {}, {}
     if blocks:
-        for name, cols in descriptor_blocks(embedder).items():
+        for name, cols in columns.items():
             r1 = [
                 recall_at_n(db_desc[:, cols], db_xy, q[:, cols], xy, dataset.positive_threshold_m, 1)[0][0]
                 for q, xy in queries
@@ -62,6 +88,7 @@ def evaluate(embedder: Embedder, dataset: Dataset, use_calib: bool = True, block
             block_norm[name] = round(float(np.linalg.norm(db_desc[:, cols], axis=1).mean()), 3)
     return {
         **({"block_ar1": block_ar1, "block_norm": block_norm} if blocks else {}),
+        **({"block_weights": block_weights} if block_weights else {}),
         "variant": embedder.variant,
         "checkpoint_sha256": embedder.checkpoint_sha256,
         "calibration": use_calib,
@@ -81,6 +108,15 @@ def markdown_table(rows: list[dict]) -> str:
         cells = [f"{r['r1'].get(c, float('nan')):.1f}" for c in conditions]
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {r['ar1']:.1f} | {r['ar1_pct']:.1f} |")
     return "\n".join(lines)
+
+
+def parse_block_weights(text: str) -> dict[str, float]:
+    try:
+        return {name: float(w) for name, w in (item.split("=") for item in text.split(","))}
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected NAME=WEIGHT,... (e.g. 2d=0.3,3d=1), got {text!r}"
+        ) from None
 
 
 def town_summary(rows_by_town: dict[str, list[dict]]) -> str:
@@ -106,6 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, help="write the rows as JSON here")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--blocks", action="store_true", help="also score each descriptor block on its own")
+    parser.add_argument(
+        "--block-weights",
+        type=parse_block_weights,
+        help="re-weigh the unit-normalised blocks before scoring, e.g. f_gfm=0.2,2d=0.3,3d=1 (unnamed: 0)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     started = time.time()
@@ -115,9 +156,11 @@ def main(argv: list[str] | None = None) -> int:
         dataset = read_synthtown(dataset_dir)
         rows = []
         for embedder in embedders:
-            rows.append(evaluate(embedder, dataset, blocks=args.blocks))
+            rows.append(evaluate(embedder, dataset, blocks=args.blocks, block_weights=args.block_weights))
             if args.no_rig_too and embedder.uses_calibration:
-                rows.append(evaluate(embedder, dataset, use_calib=False, blocks=args.blocks))
+                rows.append(
+                    evaluate(embedder, dataset, False, blocks=args.blocks, block_weights=args.block_weights)
+                )
             print(json.dumps(rows[-1]), file=sys.stderr)
         rows_by_town[dataset.name] = rows
         if len(args.dataset) > 1:

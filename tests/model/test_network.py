@@ -104,3 +104,19 @@ def test_block_weights_name_only_the_variants_blocks():
         load_config("late-fusion", {**TINY, "block_weights": {"f_gfm": 1.0}})
     with pytest.raises(ValueError, match="weight 0"):
         load_config("points", {**TINY, "block_weights": {"3d": 0.0}})
+
+
+def test_evaluate_reweighing_matches_a_network_built_with_those_block_weights():
+    """`model.evaluate --block-weights` re-weighs stored embeddings exactly as the config key would."""
+    from model.evaluate import weigh_blocks
+    from model.network import block_columns
+
+    weights = {"f_gfm": 0.2, "2d": 0.3, "3d": 1.0}
+    plain = _net("prfusion++", normalize_descriptor=True)
+    weighted = _net("prfusion++", normalize_descriptor=True, block_weights=weights)
+    weighted.load_state_dict(plain.state_dict())
+    batch = _batch(plain)
+    with torch.no_grad():
+        raw, expected = plain(batch).numpy(), weighted(batch).numpy()
+    reweighed = weigh_blocks(raw, block_columns(plain.config), weights)
+    assert abs(reweighed - expected).max() < 1e-5
