@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -48,40 +49,50 @@ def weigh_blocks(desc: np.ndarray, columns: dict[str, slice], weights: dict[str,
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
-def evaluate(
+@dataclass
+class TownEmbeddings:
+    """One checkpoint's descriptors of a town: its database run and every query run."""
+
+    db_desc: np.ndarray
+    db_xy: np.ndarray
+    queries: list[tuple[str, np.ndarray, np.ndarray]]  # (condition, descriptors, xy)
+    threshold_m: float
+
+
+def embed_town(embedder: Embedder, dataset: Dataset, use_calib: bool = True) -> TownEmbeddings:
+    db_desc, db_xy = embed_run(embedder, dataset.database_runs[0], use_calib)
+    queries = [(run.condition, *embed_run(embedder, run, use_calib)) for run in dataset.query_runs]
+    return TownEmbeddings(db_desc, db_xy, queries, dataset.positive_threshold_m)
+
+
+def score(
     embedder: Embedder,
-    dataset: Dataset,
+    town: TownEmbeddings,
     use_calib: bool = True,
     blocks: bool = False,
     block_weights: dict[str, float] | None = None,
 ) -> dict:
-    """Per-condition R@1, AR@1, AR@1%; with ``blocks``, also AR@1 of each descriptor block on its own
-    (the same embeddings, columns sliced; a diagnostic of what each block carries). ``block_weights``
-    re-weighs the blocks of the embeddings after the fact (``weigh_blocks``), to choose weights on a
-    validation set without re-embedding per candidate."""
+    """Per-condition R@1, AR@1, AR@1% of a town's embeddings; see ``evaluate``."""
     columns = descriptor_blocks(embedder)
 
-    def embed(run):
-        desc, xy = embed_run(embedder, run, use_calib)
-        return (weigh_blocks(desc, columns, block_weights) if block_weights else desc), xy
+    def weighed(desc: np.ndarray) -> np.ndarray:
+        return weigh_blocks(desc, columns, block_weights) if block_weights else desc
 
-    db_desc, db_xy = embed(dataset.database_runs[0])
+    db_desc = weighed(town.db_desc)
+    queries = [(condition, weighed(desc), xy) for condition, desc, xy in town.queries]
     n1 = one_percent_n(len(db_desc))
     per_condition, r1_pct = {}, []
-    queries = []
-    for run in dataset.query_runs:
-        q_desc, q_xy = embed(run)
-        queries.append((q_desc, q_xy))
-        curve, n_valid = recall_at_n(db_desc, db_xy, q_desc, q_xy, dataset.positive_threshold_m, 25)
+    for condition, q_desc, q_xy in queries:
+        curve, n_valid = recall_at_n(db_desc, town.db_xy, q_desc, q_xy, town.threshold_m, 25)
         if n_valid:
-            per_condition[run.condition] = round(float(curve[0]), 1)
+            per_condition[condition] = round(float(curve[0]), 1)
             r1_pct.append(float(curve[n1 - 1]))
     block_ar1, block_norm = {}, {}
     if blocks:
         for name, cols in columns.items():
             r1 = [
-                recall_at_n(db_desc[:, cols], db_xy, q[:, cols], xy, dataset.positive_threshold_m, 1)[0][0]
-                for q, xy in queries
+                recall_at_n(db_desc[:, cols], town.db_xy, q[:, cols], xy, town.threshold_m, 1)[0][0]
+                for _, q, xy in queries
             ]
             block_ar1[name] = round(float(np.mean(r1)), 1)
             # The block's share of the (unit) descriptor: ~0 means the network switched that block off.
@@ -99,12 +110,31 @@ def evaluate(
     }
 
 
+def evaluate(
+    embedder: Embedder,
+    dataset: Dataset,
+    use_calib: bool = True,
+    blocks: bool = False,
+    block_weights: dict[str, float] | None = None,
+) -> dict:
+    """Per-condition R@1, AR@1, AR@1%; with ``blocks``, also AR@1 of each descriptor block on its own
+    (the same embeddings, columns sliced; a diagnostic of what each block carries). ``block_weights``
+    re-weighs the blocks of the embeddings after the fact (``weigh_blocks``)."""
+    return score(embedder, embed_town(embedder, dataset, use_calib), use_calib, blocks, block_weights)
+
+
+def row_name(row: dict) -> str:
+    weights = row.get("block_weights")
+    suffix = " [" + ",".join(f"{k}={v:g}" for k, v in weights.items()) + "]" if weights else ""
+    return row["variant"] + ("" if row["calibration"] else " (no rig)") + suffix
+
+
 def markdown_table(rows: list[dict]) -> str:
     conditions = [c for c in CONDITIONS if any(c in r["r1"] for r in rows)]
     head = "| variant | " + " | ".join(conditions) + " | AR@1 | AR@1% |"
     lines = [head, "|" + "---|" * (len(conditions) + 3)]
     for r in rows:
-        name = r["variant"] + ("" if r["calibration"] else " (no rig)")
+        name = row_name(r)
         cells = [f"{r['r1'].get(c, float('nan')):.1f}" for c in conditions]
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {r['ar1']:.1f} | {r['ar1_pct']:.1f} |")
     return "\n".join(lines)
@@ -127,7 +157,7 @@ def town_summary(rows_by_town: dict[str, list[dict]]) -> str:
     lines = [head, "|" + "---|" * (len(towns) + 2)]
     for i, first in enumerate(rows_by_town[towns[0]]):
         ar1 = [rows_by_town[t][i]["ar1"] for t in towns]
-        name = first["variant"] + ("" if first["calibration"] else " (no rig)")
+        name = row_name(first)
         lines.append(f"| {name} | " + " | ".join(f"{a:.1f}" for a in ar1) + f" | {np.mean(ar1):.2f} |")
     return "\n".join(lines)
 
@@ -145,7 +175,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--block-weights",
         type=parse_block_weights,
-        help="re-weigh the unit-normalised blocks before scoring, e.g. f_gfm=0.2,2d=0.3,3d=1 (unnamed: 0)",
+        nargs="+",
+        default=[],
+        help="also score these re-weighings of the unit-normalised blocks (each a row, from the same "
+        "embeddings), e.g. 2d=0.3,3d=1 f_gfm=0.2,2d=0.3,3d=1; a block not named gets 0",
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -156,21 +189,22 @@ def main(argv: list[str] | None = None) -> int:
         dataset = read_synthtown(dataset_dir)
         rows = []
         for embedder in embedders:
-            rows.append(evaluate(embedder, dataset, blocks=args.blocks, block_weights=args.block_weights))
-            if args.no_rig_too and embedder.uses_calibration:
-                rows.append(
-                    evaluate(embedder, dataset, False, blocks=args.blocks, block_weights=args.block_weights)
-                )
-            print(json.dumps(rows[-1]), file=sys.stderr)
+            for use_calib in (True, False) if args.no_rig_too and embedder.uses_calibration else (True,):
+                town = embed_town(embedder, dataset, use_calib)
+                names = set(descriptor_blocks(embedder))
+                weight_sets = [w for w in args.block_weights if set(w) <= names and len(names) > 1]
+                for weights in [None, *weight_sets]:
+                    rows.append(score(embedder, town, use_calib, args.blocks, weights))
+                    print(json.dumps(rows[-1]), file=sys.stderr)
         rows_by_town[dataset.name] = rows
         if len(args.dataset) > 1:
             print(f"\n{dataset.name}:")
         print(markdown_table(rows))
         for r in rows:
             if r.get("block_ar1"):
-                print(f"{r['variant']}: AR@1 of each descriptor block alone: {r['block_ar1']}")
+                print(f"{row_name(r)}: AR@1 of each descriptor block alone: {r['block_ar1']}")
                 print(
-                    f"{r['variant']}: mean norm of each block in the database descriptors: {r['block_norm']}"
+                    f"{row_name(r)}: mean norm of each block in the database descriptors: {r['block_norm']}"
                 )
     if len(args.dataset) > 1:
         print("\nAR@1 per town:\n" + town_summary(rows_by_town))

@@ -164,3 +164,33 @@ def test_offline_evaluation_over_several_towns_reports_each_and_the_mean(tmp_pat
     ar1 = [rows[t][0]["ar1"] for t in rows]
     summary = capsys.readouterr().out.split("AR@1 per town:")[1]
     assert f"| points | {ar1[0]:.1f} | {ar1[1]:.1f} | {np.mean(ar1):.2f} |" in summary
+
+
+def test_offline_evaluation_scores_block_reweighings_from_the_same_embeddings(tmp_path, capsys):
+    """`--block-weights W1 W2`: one more row per weighing that names only the checkpoint's blocks."""
+    from evaluation_testdata import write_tiny_dataset
+
+    from model.evaluate import main
+
+    init_checkpoint(tmp_path / "lf.pt", "late-fusion", TINY, seed=1)
+    town = write_tiny_dataset(tmp_path / "town")
+    out = tmp_path / "rows.json"
+    weights = ["2d=0.5,3d=1", "3d=1", "f_gfm=1,3d=1"]  # late fusion has no f_GFM block: skipped
+    args = ["--dataset", str(town), "--checkpoints", str(tmp_path / "lf.pt"), "--threads", "1"]
+    assert main([*args, "--block-weights", *weights, "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [r.get("block_weights") for r in rows] == [None, {"2d": 0.5, "3d": 1.0}, {"3d": 1.0}]
+    assert "| late-fusion [2d=0.5,3d=1] |" in capsys.readouterr().out
+
+
+def test_weigh_blocks_unit_normalises_and_scales_each_block():
+    from model.evaluate import weigh_blocks
+
+    desc = np.random.default_rng(0).normal(size=(5, 6))
+    cols = {"2d": slice(0, 3), "3d": slice(3, 6)}
+    out = weigh_blocks(desc, cols, {"2d": 0.5, "3d": 1.0})
+    assert np.allclose(np.linalg.norm(out, axis=1), 1.0)
+    assert np.allclose(np.linalg.norm(out[:, :3], axis=1) / np.linalg.norm(out[:, 3:], axis=1), 0.5)
+    unit_3d = desc[:, 3:] / np.linalg.norm(desc[:, 3:], axis=1, keepdims=True)
+    only_3d = weigh_blocks(desc, cols, {"3d": 1.0})
+    assert np.allclose(only_3d[:, :3], 0.0) and np.allclose(only_3d[:, 3:], unit_3d)
