@@ -85,7 +85,7 @@ def score(
     for condition, q_desc, q_xy in queries:
         curve, n_valid = recall_at_n(db_desc, town.db_xy, q_desc, q_xy, town.threshold_m, 25)
         if n_valid:
-            per_condition[condition] = round(float(curve[0]), 1)
+            per_condition[condition] = float(curve[0])
             r1_pct.append(float(curve[n1 - 1]))
     block_ar1, block_norm = {}, {}
     if blocks:
@@ -103,7 +103,8 @@ def score(
         "variant": embedder.variant,
         "checkpoint_sha256": embedder.checkpoint_sha256,
         "calibration": use_calib,
-        "r1": per_condition,
+        "r1": {condition: round(r1, 1) for condition, r1 in per_condition.items()},
+        # from the unrounded recalls, as the HTTP harness reports it
         "ar1": round(float(np.mean(list(per_condition.values()))), 1),
         "ar1_pct": round(float(np.mean(r1_pct)), 1),
         "trained": bool(embedder.meta.get("trained", False)),
