@@ -79,7 +79,8 @@ def resume_path(out: Path) -> Path:
 def training_settings(config: dict, args: argparse.Namespace) -> dict:
     settings = dict(TRAIN_DEFAULTS)
     settings.update(config.get("training", {}))
-    for key in ("epochs", "steps_per_epoch", "pairs", "frames", "val_frames", "val_seed", "seed"):
+    keys = ("epochs", "steps_per_epoch", "pairs", "frames", "val_frames", "val_seed", "seed")
+    for key in (*keys, "daylight_epochs", "block_loss_weight"):
         value = getattr(args, key, None)
         if value is not None:
             settings[key] = value
@@ -271,6 +272,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--val-frames", dest="val_frames", type=int, help="database frames of the validation town"
     )
     parser.add_argument("--seed", type=int, help="initialisation / sampling seed")
+    parser.add_argument(
+        "--daylight-epochs",
+        dest="daylight_epochs",
+        type=int,
+        help="first N epochs pair daylight runs only (default 3; 0 = the recipe before session 5)",
+    )
+    parser.add_argument(
+        "--block-loss-weight",
+        dest="block_loss_weight",
+        type=float,
+        help="weight of the per-modality block losses (default 0.5; 0 = the fused loss only)",
+    )
     parser.add_argument(
         "--threads",
         type=int,

@@ -19,6 +19,17 @@ def test_cli_overrides_reach_the_settings():
     assert s["positive_m"] == 10.0 and s["negative_m"] == 50.0 and s["lr"] == 1e-3
 
 
+def test_the_recipe_defaults_and_their_cli_switches():
+    """Session 5's recipe is the default; `--daylight-epochs 0 --block-loss-weight 0` is the one before it
+    (what the ablation table was trained with)."""
+    s = training_settings(load_config("prfusion++"), _args())
+    assert s["daylight_epochs"] == 3 and s["block_loss_weight"] == 0.5
+    old = training_settings(
+        load_config("prfusion++"), _args("--daylight-epochs", "0", "--block-loss-weight", "0")
+    )
+    assert old["daylight_epochs"] == 0 and old["block_loss_weight"] == 0.0
+
+
 def test_training_on_an_evaluation_town_is_refused():
     with pytest.raises(ValueError, match="validation/evaluation"):
         training_settings(load_config("prfusion++"), _args("--train-seeds", "1001,3001"))
