@@ -64,6 +64,20 @@ TRAIN_DEFAULTS = {
 }
 
 
+# The settings a `prfusion train` flag of the same name overrides (train_seeds is parsed on its own).
+CLI_SETTINGS = (
+    "epochs",
+    "steps_per_epoch",
+    "pairs",
+    "frames",
+    "val_frames",
+    "val_seed",
+    "seed",
+    "daylight_epochs",
+    "block_loss_weight",
+)
+
+
 def git_revision() -> str:
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True)
@@ -79,8 +93,7 @@ def resume_path(out: Path) -> Path:
 def training_settings(config: dict, args: argparse.Namespace) -> dict:
     settings = dict(TRAIN_DEFAULTS)
     settings.update(config.get("training", {}))
-    keys = ("epochs", "steps_per_epoch", "pairs", "frames", "val_frames", "val_seed", "seed")
-    for key in (*keys, "daylight_epochs", "block_loss_weight"):
+    for key in CLI_SETTINGS:
         value = getattr(args, key, None)
         if value is not None:
             settings[key] = value
