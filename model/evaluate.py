@@ -32,11 +32,6 @@ def embed_run(embedder: Embedder, run, use_calib: bool) -> tuple[np.ndarray, np.
     return embedder.embed_prepared(prepared), run.poses[:, :2]
 
 
-def descriptor_blocks(embedder: Embedder) -> dict[str, slice]:
-    """Named column ranges of the descriptor: its f_GFM / 2D / 3D GeM blocks (model.network)."""
-    return block_columns(embedder.config)
-
-
 def weigh_blocks(desc: np.ndarray, columns: dict[str, slice], weights: dict[str, float]) -> np.ndarray:
     """The descriptors as config ``block_weights`` would make them: each block unit-normalised and scaled
     by its weight (a block not named gets 0), the whole re-normalised."""
@@ -73,7 +68,7 @@ def score(
     block_weights: dict[str, float] | None = None,
 ) -> dict:
     """Per-condition R@1, AR@1, AR@1% of a town's embeddings; see ``evaluate``."""
-    columns = descriptor_blocks(embedder)
+    columns = block_columns(embedder.config)  # the f_GFM / 2D / 3D GeM blocks
 
     def weighed(desc: np.ndarray) -> np.ndarray:
         return weigh_blocks(desc, columns, block_weights) if block_weights else desc
@@ -87,6 +82,7 @@ def score(
         if n_valid:
             per_condition[condition] = float(curve[0])
             r1_pct.append(float(curve[n1 - 1]))
+    ar1 = float(np.mean(list(per_condition.values())))
     block_ar1, block_norm = {}, {}
     if blocks:
         for name, cols in columns.items():
@@ -105,7 +101,8 @@ def score(
         "calibration": use_calib,
         "r1": {condition: round(r1, 1) for condition, r1 in per_condition.items()},
         # from the unrounded recalls, as the HTTP harness reports it
-        "ar1": round(float(np.mean(list(per_condition.values()))), 1),
+        "ar1": round(ar1, 1),
+        "ar1_exact": ar1,  # what a mean over towns is taken of
         "ar1_pct": round(float(np.mean(r1_pct)), 1),
         "trained": bool(embedder.meta.get("trained", False)),
     }
@@ -157,7 +154,7 @@ def town_summary(rows_by_town: dict[str, list[dict]]) -> str:
     head = "| variant | " + " | ".join(towns) + " | mean AR@1 |"
     lines = [head, "|" + "---|" * (len(towns) + 2)]
     for i, first in enumerate(rows_by_town[towns[0]]):
-        ar1 = [rows_by_town[t][i]["ar1"] for t in towns]
+        ar1 = [rows_by_town[t][i]["ar1_exact"] for t in towns]
         name = row_name(first)
         lines.append(f"| {name} | " + " | ".join(f"{a:.1f}" for a in ar1) + f" | {np.mean(ar1):.2f} |")
     return "\n".join(lines)
@@ -192,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         for embedder in embedders:
             for use_calib in (True, False) if args.no_rig_too and embedder.uses_calibration else (True,):
                 town = embed_town(embedder, dataset, use_calib)
-                names = set(descriptor_blocks(embedder))
+                names = set(block_columns(embedder.config))
                 weight_sets = [w for w in args.block_weights if set(w) <= names and len(names) > 1]
                 for weights in [None, *weight_sets]:
                     rows.append(score(embedder, town, use_calib, args.blocks, weights))

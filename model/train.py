@@ -217,7 +217,7 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             optimizer.step()
             schedule.step()
-            losses.append(float(stats.loss))
+            losses.append(stats.loss.item())
             active.append(stats.active_fraction)
             bar.set_postfix(loss=f"{np.mean(losses[-10:]):.3f}", active=f"{np.mean(active[-10:]):.2f}")
         val = town_recall(model, val_town, calibrated)

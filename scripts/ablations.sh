@@ -1,26 +1,36 @@
 #!/usr/bin/env bash
-# The ablation table of docs/RESULTS.md: trains the full prfusion++ and each paper ablation with the same small
-# budget (1 epoch x 60 steps, 960 training frames each) on the SynthTown training towns, then scores every one
-# through the HTTP API on the held-out towns with scripts/results.sh.
-#   usage: scripts/ablations.sh [OUT_DIR=var/results] ; env CKPT_DIR (var/ablations), EPOCHS (1), STEPS (60),
+# The ablation table of docs/RESULTS.md: trains each paper ablation of prfusion++ with the shipped five's budget and
+# recipe (10 epochs x 60 steps, today's training defaults) on the SynthTown training towns, then scores every one
+# through the HTTP API on the held-out towns with scripts/results.sh. The full model's row is the shipped
+# model/checkpoints/prfusion++.pt (trained by the same command; training here is deterministic, docs/MODEL.md),
+# copied in unless CKPT_DIR already has one.
+#   usage: scripts/ablations.sh [OUT_DIR=var/results] ; env CKPT_DIR (var/ablations10), EPOCHS (10), STEPS (60),
+#          JOBS (2 trainings side by side, one torch thread each), RECIPE (extra `prfusion train` flags),
 #          KEEP_REPORTS=1 (see scripts/results.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-var/results}
-CKPT_DIR=${CKPT_DIR:-var/ablations}
-EPOCHS=${EPOCHS:-1}
+CKPT_DIR=${CKPT_DIR:-var/ablations10}
+EPOCHS=${EPOCHS:-10}
 STEPS=${STEPS:-60}
+JOBS=${JOBS:-2}
+RECIPE=${RECIPE:-}
 PY=${PY:-.venv/bin/python}
-# The table in docs/RESULTS.md was trained before the daylight curriculum and the per-modality losses became the
-# defaults (session 5); RECIPE="" trains the ablations with today's defaults instead (3 daylight epochs would be
-# all of a 1-epoch run).
-RECIPE=${RECIPE-"--daylight-epochs 0 --block-loss-weight 0"}
-VARIANTS="prfusion++ prfusion++-no-gfm prfusion++-no-ndm prfusion++-no-lfm prfusion++-vanilla-attn prfusion++-metric-no-ode prfusion++-no-activation prfusion++-gfm-add"
+ABLATIONS="prfusion++-no-gfm prfusion++-no-ndm prfusion++-vanilla-attn prfusion++-metric-no-ode prfusion++-no-activation prfusion++-gfm-add prfusion++-no-lfm"
 mkdir -p "$CKPT_DIR" var/log
-for variant in $VARIANTS; do
-  [ -f "$CKPT_DIR/$variant.pt" ] && continue
+if [ ! -f "$CKPT_DIR/prfusion++.pt" ] && [ "$EPOCHS/$STEPS/$RECIPE" = "10/60/" ]; then
+  cp model/checkpoints/prfusion++.pt model/checkpoints/prfusion++.json "$CKPT_DIR/"
+fi
+train_one() {
+  local variant=$1
+  [ -f "$CKPT_DIR/$variant.pt" ] && return 0
+  # shellcheck disable=SC2086  # RECIPE is a list of flags
   $PY prfusion_cli.py train --config "$variant" --out "$CKPT_DIR/$variant.pt" --epochs "$EPOCHS" \
-    --steps-per-epoch "$STEPS" $RECIPE > "var/log/ablate-$variant.log" 2>&1
-  tail -n 1 "var/log/ablate-$variant.log"
-done
-VARIANTS="$VARIANTS" CHECKPOINTS="$CKPT_DIR" TAG=ablation- scripts/results.sh "$OUT"
+    --steps-per-epoch "$STEPS" --threads 1 $RECIPE > "var/log/ablate-$variant.log" 2>&1
+  echo "$variant: $(tail -n 1 "var/log/ablate-$variant.log")"
+}
+export -f train_one
+export CKPT_DIR EPOCHS STEPS RECIPE PY
+VARIANTS="prfusion++ $ABLATIONS"
+printf '%s\n' $VARIANTS | xargs -P "$JOBS" -I{} bash -c 'train_one "$1"' _ {}
+VARIANTS="$VARIANTS" CHECKPOINTS="$CKPT_DIR" TAG=ablation10- scripts/results.sh "$OUT"

@@ -119,12 +119,12 @@ def test_unknown_variant_is_named():
     [("prfusion++", ["f_gfm", "2d", "3d"]), ("late-fusion", ["2d", "3d"]), ("points", ["3d"])],
 )
 def test_descriptor_blocks_tile_the_descriptor(variant, blocks, tmp_path):
-    from model.evaluate import descriptor_blocks
+    from model.network import block_columns
 
     path = tmp_path / f"{variant}.pt"
     init_checkpoint(path, variant, TINY, seed=1)
     emb = Embedder.load(path)
-    found = descriptor_blocks(emb)
+    found = block_columns(emb.config)
     assert list(found) == blocks
     covered = np.concatenate([np.arange(emb.descriptor_dim)[s] for s in found.values()])
     assert covered.tolist() == list(range(emb.descriptor_dim))
@@ -161,7 +161,7 @@ def test_offline_evaluation_over_several_towns_reports_each_and_the_mean(tmp_pat
     assert main([*args, "--out", str(out)]) == 0
     rows = json.loads(out.read_text())["rows_by_town"]
     assert list(rows) == ["town-a", "town-b"]
-    ar1 = [rows[t][0]["ar1"] for t in rows]
+    ar1 = [rows[t][0]["ar1_exact"] for t in rows]
     summary = capsys.readouterr().out.split("AR@1 per town:")[1]
     assert f"| points | {ar1[0]:.1f} | {ar1[1]:.1f} | {np.mean(ar1):.2f} |" in summary
 
