@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The ablation table of docs/RESULTS.md: trains each paper ablation of prfusion++ with the shipped five's budget and
 # recipe (10 epochs x 60 steps, today's training defaults) on the SynthTown training towns, then scores every one
-# through the HTTP API on the held-out towns with scripts/results.sh. The full model's row is the shipped
-# model/checkpoints/prfusion++.pt (trained by the same command; training here is deterministic, docs/MODEL.md),
-# copied in unless CKPT_DIR already has one.
+# through the HTTP API on the held-out towns with scripts/results.sh. At that budget the full model's row is the
+# shipped model/checkpoints/prfusion++.pt and the no-LFM row the shipped prfusion.pt (the same network: training
+# here is deterministic and the variant name enters only labels, docs/MODEL.md), copied in unless CKPT_DIR has them.
 #   usage: scripts/ablations.sh [OUT_DIR=var/results] ; env CKPT_DIR (var/ablations10), EPOCHS (10), STEPS (60),
 #          JOBS (2 trainings side by side, one torch thread each), RECIPE (extra `prfusion train` flags),
 #          KEEP_REPORTS=1 (see scripts/results.sh)
@@ -18,8 +18,13 @@ RECIPE=${RECIPE:-}
 PY=${PY:-.venv/bin/python}
 ABLATIONS="prfusion++-no-gfm prfusion++-no-ndm prfusion++-vanilla-attn prfusion++-metric-no-ode prfusion++-no-activation prfusion++-gfm-add prfusion++-no-lfm"
 mkdir -p "$CKPT_DIR" var/log
-if [ ! -f "$CKPT_DIR/prfusion++.pt" ] && [ "$EPOCHS/$STEPS/$RECIPE" = "10/60/" ]; then
-  cp model/checkpoints/prfusion++.pt model/checkpoints/prfusion++.json "$CKPT_DIR/"
+if [ "$EPOCHS/$STEPS/$RECIPE" = "10/60/" ]; then
+  for pair in prfusion++:prfusion++ prfusion++-no-lfm:prfusion; do
+    row=${pair%%:*} shipped=${pair#*:}
+    [ -f "$CKPT_DIR/$row.pt" ] && continue
+    cp "model/checkpoints/$shipped.pt" "$CKPT_DIR/$row.pt"
+    cp "model/checkpoints/$shipped.json" "$CKPT_DIR/$row.json"
+  done
 fi
 train_one() {
   local variant=$1
