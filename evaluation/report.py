@@ -131,22 +131,34 @@ def summarize(
     }
 
 
-def recompute_ar1(report: Mapping[str, Any]) -> float:
-    """AR@1 straight from the raw answers in a report (positions of the results, not place ids).
+QueryKey = tuple[str, str, str]  # (dataset name, run, frame)
 
-    Independent of `summarize`'s id mapping: a query counts when its first result lies within the
-    threshold, and is skipped when no database entry does.
+
+def top1_hits(report: Mapping[str, Any]) -> dict[QueryKey, bool]:
+    """Every evaluated query of a report -> whether its first answer lies within the threshold.
+
+    Positions of the results, not place ids; a query is skipped when no database entry lies that close.
     """
     threshold = float(report["positive_threshold_m"])
     database_xy = np.array([[d["x"], d["y"]] for d in report["database"]], dtype=np.float64)
-    per_run: dict[str, list[bool]] = {}
+    dataset = str(report.get("dataset", {}).get("name", ""))
+    hits: dict[QueryKey, bool] = {}
     for query in report["queries"]:
         qxy = np.array([query["x"], query["y"]], dtype=np.float64)
         if np.min(np.linalg.norm(database_xy - qxy, axis=1)) > threshold:
             continue
         results = query["results"]
         hit = bool(results) and math.dist((results[0]["x"], results[0]["y"]), qxy) <= threshold
-        per_run.setdefault(query["run"], []).append(hit)
+        hits[(dataset, str(query["run"]), str(query["frame"]))] = hit
+    return hits
+
+
+def recompute_ar1(report: Mapping[str, Any]) -> float:
+    """AR@1 straight from the raw answers in a report (``top1_hits``), independent of `summarize`'s id
+    mapping."""
+    per_run: dict[str, list[bool]] = {}
+    for (_, run, _), hit in top1_hits(report).items():
+        per_run.setdefault(run, []).append(hit)
     return float(np.mean([100.0 * np.mean(hits) for hits in per_run.values()]))
 
 

@@ -5,7 +5,8 @@
 #   usage: scripts/results.sh [OUT_DIR=var/results]
 #   env: VARIANTS ("image-gem points late-fusion prfusion prfusion++"), CHECKPOINTS (model/checkpoints),
 #        TOWNS ("3001 3002"), TAG (prefix of report names), PORT, KEEP_REPORTS=1 (skip a variant whose
-#        reports already exist for every town, e.g. to finish an interrupted run)
+#        reports already exist for every town, e.g. to finish an interrupted run), REFERENCE (prfusion++: the
+#        model the others are compared with query by query over all towns, evaluation/paired.py)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-var/results}
@@ -42,4 +43,15 @@ for seed in $TOWNS; do
   for variant in $VARIANTS; do args+=("$variant=$OUT/report-$TAG$variant-$seed/report.json"); done
   $PY -m evaluation.report "${args[@]}" --out "$OUT/${TAG}comparison-$seed" --title "SynthTown town $seed (held out)"
 done
+REFERENCE=${REFERENCE:-prfusion++}
+if [[ " $VARIANTS " == *" $REFERENCE "* ]]; then
+  args=()
+  for variant in $VARIANTS; do
+    paths=()
+    for seed in $TOWNS; do paths+=("$OUT/report-$TAG$variant-$seed/report.json"); done
+    args+=("$variant=$(IFS=,; echo "${paths[*]}")")
+  done
+  $PY -m evaluation.paired --reference "$REFERENCE" "${args[@]}" > "$OUT/${TAG}paired.md"
+  cat "$OUT/${TAG}paired.md"
+fi
 echo "results: $OUT/${TAG}comparison-*/comparison.md"

@@ -1,0 +1,143 @@
+"""`python -m evaluation.paired`: is one model's top-1 really better than another's on the same queries?
+
+At AR@1 near 99 % two models differ by a handful of queries, and a difference of 0.4 points on one town
+can be the luck of a few frames. Each `report.json` keeps every query's answers, so two models evaluated
+on the same towns can be compared query by query: how many queries only the reference gets right
+(wins), how many only the other model gets right (losses), and the exact two-sided McNemar (sign) test
+of wins against losses; queries both get right or both miss say nothing about which is better.
+
+A query's top-1 is right when its first result lies within the report's positive threshold of the
+query (`evaluation.report.top1_hits`, what `recompute_ar1` counts); queries with no database frame that
+close are left out, as the protocol skips them. Reports of several towns pool: queries are matched by
+(dataset, run, frame).
+
+    R=var/results/report
+    python -m evaluation.paired --reference prfusion++ \\
+        prfusion++=$R-prfusion++-3001/report.json,$R-prfusion++-3002/report.json \\
+        late-fusion=$R-late-fusion-3001/report.json,$R-late-fusion-3002/report.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from evaluation.report import QueryKey, top1_hits
+
+
+def pooled_hits(reports: Iterable[Mapping[str, Any]]) -> dict[QueryKey, bool]:
+    """The hits of several reports (one per town); a query met twice is a mistake, not a vote."""
+    pooled: dict[QueryKey, bool] = {}
+    for report in reports:
+        hits = top1_hits(report)
+        if overlap := pooled.keys() & hits.keys():
+            raise ValueError(
+                f"{len(overlap)} queries appear in two reports of one model, e.g. {min(overlap)}"
+            )
+        pooled.update(hits)
+    return pooled
+
+
+def mcnemar_exact_p(wins: int, losses: int) -> float:
+    """Two-sided exact McNemar p-value: the chance of a split at least this uneven if both models were
+    equally likely to be the one right on a query where they disagree."""
+    n = wins + losses
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(wins, losses) + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+@dataclass(frozen=True)
+class PairedResult:
+    """The reference against one other model on the queries both were asked."""
+
+    other: str
+    queries: int
+    reference_right: int
+    other_right: int
+    wins: int  # reference right, other wrong
+    losses: int  # other right, reference wrong
+
+    @property
+    def p_value(self) -> float:
+        return mcnemar_exact_p(self.wins, self.losses)
+
+
+def compare(
+    reference: Mapping[QueryKey, bool], other: Mapping[QueryKey, bool], other_name: str
+) -> PairedResult:
+    common = reference.keys() & other.keys()
+    if not common:
+        raise ValueError(f"{other_name} was asked none of the reference's queries (different towns?)")
+    if missing := len(reference.keys() ^ other.keys()):
+        raise ValueError(
+            f"{other_name} and the reference were asked different queries ({missing} not shared)"
+        )
+    keys = sorted(common)
+    ref = np.array([reference[k] for k in keys])
+    oth = np.array([other[k] for k in keys])
+    return PairedResult(
+        other=other_name,
+        queries=len(keys),
+        reference_right=int(ref.sum()),
+        other_right=int(oth.sum()),
+        wins=int((ref & ~oth).sum()),
+        losses=int((~ref & oth).sum()),
+    )
+
+
+def render_paired(reference: str, results: Sequence[PairedResult]) -> str:
+    lines = [
+        f"| {reference} against | queries | {reference} right | other right | wins | losses "
+        "| p (exact McNemar) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        lines.append(
+            f"| {r.other} | {r.queries} | {r.reference_right} | {r.other_right} | {r.wins} | {r.losses} "
+            f"| {r.p_value:.3g} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m evaluation.paired",
+        description="Query-by-query comparison of models evaluated on the same towns (exact McNemar test).",
+    )
+    parser.add_argument(
+        "models",
+        nargs="+",
+        help="LABEL=REPORT.json[,REPORT.json...] (one report per town, same towns for all)",
+    )
+    parser.add_argument("--reference", required=True, help="the LABEL every other model is compared with")
+    parser.add_argument("--json", action="store_true", help="print the results as JSON instead of a table")
+    args = parser.parse_args(argv)
+    hits: dict[str, dict[QueryKey, bool]] = {}
+    for item in args.models:
+        label, sep, paths = item.partition("=")
+        if not sep or not paths:
+            parser.error(f"expected LABEL=REPORT.json[,REPORT.json...], got {item!r}")
+        hits[label] = pooled_hits(json.loads(Path(p).read_text()) for p in paths.split(","))
+    if args.reference not in hits:
+        parser.error(f"--reference {args.reference!r} is none of the labels {', '.join(hits)}")
+    results = [
+        compare(hits[args.reference], h, label) for label, h in hits.items() if label != args.reference
+    ]
+    if args.json:
+        print(json.dumps([{**r.__dict__, "p_value": r.p_value} for r in results], indent=2))
+    else:
+        print(render_paired(args.reference, results), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

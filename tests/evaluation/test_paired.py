@@ -1,0 +1,77 @@
+"""evaluation/paired.py: query-by-query comparison of two models' reports, on hand-made answers."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from evaluation.paired import PairedResult, compare, main, mcnemar_exact_p, pooled_hits
+from evaluation.report import top1_hits
+
+DATABASE = [{"place_id": f"db{i}", "run": "db", "frame": str(i), "x": 30.0 * i, "y": 0.0} for i in range(4)]
+
+
+def _report(town: str, top1: list[int | None]) -> dict:
+    """Query k stands at database frame k's position (k = 0..3) plus one with no positive (x = 900 m);
+    its first answer is database frame top1[k] (None: no answer)."""
+    queries = []
+    for k, answer in enumerate(top1):
+        x = 30.0 * k + 1.0 if k < 4 else 900.0
+        results = (
+            []
+            if answer is None
+            else [{"place_id": f"db{answer}", "distance": 0.1, "x": 30.0 * answer, "y": 0.0}]
+        )
+        queries.append(
+            {"run": "q_sun", "frame": str(k), "condition": "sun", "x": x, "y": 0.0, "results": results}
+        )
+    return {"positive_threshold_m": 25.0, "database": DATABASE, "queries": queries, "dataset": {"name": town}}
+
+
+def test_top1_hits_skip_queries_without_a_positive_and_count_empty_answers_as_misses():
+    hits = top1_hits(_report("a", [0, 2, None, 3, 0]))
+    assert hits == {("a", "q_sun", str(k)): hit for k, hit in enumerate([True, False, False, True])}
+
+
+@pytest.mark.parametrize(
+    ("wins", "losses", "p"),
+    [(8, 2, 2 * (1 + 10 + 45) / 1024), (0, 4, 2 / 16), (3, 3, 1.0), (0, 0, 1.0), (20, 0, 2 / 2**20)],
+)
+def test_exact_mcnemar_by_hand(wins, losses, p):
+    assert mcnemar_exact_p(wins, losses) == pytest.approx(p)
+    assert mcnemar_exact_p(losses, wins) == pytest.approx(p)  # two-sided
+
+
+def test_wins_and_losses_count_only_the_queries_the_models_disagree_on():
+    reference = pooled_hits([_report("a", [0, 1, 0, 3]), _report("b", [0, 0, 2, 3])])
+    other = pooled_hits([_report("a", [0, 0, 2, 3]), _report("b", [1, 1, 2, 0])])
+    # town a: ref right 0,1,3 / other right 0,2,3; town b: ref right 0,2,3 / other right 1,2
+    r = compare(reference, other, "other")
+    assert r == PairedResult("other", queries=8, reference_right=6, other_right=5, wins=3, losses=2)
+    assert r.p_value == pytest.approx(1.0)
+
+
+def test_reports_of_different_queries_are_refused():
+    with pytest.raises(ValueError, match="different queries"):
+        compare(pooled_hits([_report("a", [0, 1, 2, 3])]), pooled_hits([_report("a", [0, 1, 2])]), "short")
+    with pytest.raises(ValueError, match="none of the reference's queries"):
+        compare(pooled_hits([_report("a", [0, 1])]), pooled_hits([_report("b", [0, 1])]), "elsewhere")
+    with pytest.raises(ValueError, match="two reports of one model"):
+        pooled_hits([_report("a", [0]), _report("a", [0])])
+
+
+def test_command_pools_towns_and_prints_one_row_per_other_model(tmp_path, capsys):
+    paths = {}
+    for label, answers in {"ref": ([0, 1, 2, 3], [0, 1, 2, 3]), "x": ([1, 1, 2, 3], [1, 0, 2, 3])}.items():
+        for town, top1 in zip(("a", "b"), answers, strict=True):
+            paths.setdefault(label, []).append(tmp_path / f"{label}-{town}.json")
+            paths[label][-1].write_text(json.dumps(_report(town, top1)))
+    args = [f"{label}={','.join(map(str, p))}" for label, p in paths.items()]
+    assert main(["--reference", "ref", *args]) == 0
+    assert "| x | 8 | 8 | 5 | 3 | 0 | 0.25 |" in capsys.readouterr().out
+    assert main(["--reference", "ref", "--json", *args]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert (row["wins"], row["losses"], row["p_value"]) == (3, 0, 0.25)
+    with pytest.raises(SystemExit):
+        main(["--reference", "nobody", *args])
