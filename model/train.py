@@ -5,12 +5,13 @@ recorded in the checkpoint), rendered once into var/cache. Each step draws ancho
 from one town across its runs (database + query conditions), augments them, and minimises the
 batch-hard triplet loss. After every epoch: R@1 (25 m) of the validation town's query runs
 against its database run, and two files: CHECKPOINT (weights, config, provenance; what ships)
-and var/train/<name>.resume.pt (optimizer state too; what --resume reads).
+and var/train/<name>-<path hash>.resume.pt (optimizer state too; what --resume reads).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import subprocess
@@ -87,7 +88,11 @@ def git_revision() -> str:
 
 
 def resume_path(out: Path) -> Path:
-    return REPO_ROOT / "var" / "train" / f"{out.stem}.resume.pt"
+    """Where --resume finds the optimizer state of the run writing ``out``: keyed by the checkpoint's full
+    path, so two runs writing the same file name in different folders (a shipped checkpoint and a second
+    seed) do not continue each other's state."""
+    key = hashlib.sha1(str(out.resolve()).encode()).hexdigest()[:10]
+    return REPO_ROOT / "var" / "train" / f"{out.stem}-{key}.resume.pt"
 
 
 def training_settings(config: dict, args: argparse.Namespace) -> dict:

@@ -4,9 +4,10 @@
 # through the HTTP API on the held-out towns with scripts/results.sh. At that budget the full model's row is the
 # shipped model/checkpoints/prfusion++.pt and the no-LFM row the shipped prfusion.pt (the same network: training
 # here is deterministic and the variant name enters only labels, docs/MODEL.md), copied in unless CKPT_DIR has them.
+# A training whose sidecar has fewer than EPOCHS epochs (an interrupted run) is resumed, a finished one skipped.
 #   usage: scripts/ablations.sh [OUT_DIR=var/results] ; env CKPT_DIR (var/ablations10), EPOCHS (10), STEPS (60),
 #          JOBS (2 trainings side by side, one torch thread each), RECIPE (extra `prfusion train` flags),
-#          KEEP_REPORTS=1 (see scripts/results.sh)
+#          ABLATIONS (which ablations to train and score), KEEP_REPORTS=1 (see scripts/results.sh)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-var/results}
@@ -16,7 +17,7 @@ STEPS=${STEPS:-60}
 JOBS=${JOBS:-2}
 RECIPE=${RECIPE:-}
 PY=${PY:-.venv/bin/python}
-ABLATIONS="prfusion++-no-gfm prfusion++-no-ndm prfusion++-vanilla-attn prfusion++-metric-no-ode prfusion++-no-activation prfusion++-gfm-add prfusion++-no-lfm"
+ABLATIONS=${ABLATIONS:-"prfusion++-no-gfm prfusion++-no-ndm prfusion++-vanilla-attn prfusion++-metric-no-ode prfusion++-no-activation prfusion++-gfm-add prfusion++-no-lfm"}
 mkdir -p "$CKPT_DIR" var/log
 if [ "$EPOCHS/$STEPS/$RECIPE" = "10/60/" ]; then
   for pair in prfusion++:prfusion++ prfusion++-no-lfm:prfusion; do
@@ -27,11 +28,15 @@ if [ "$EPOCHS/$STEPS/$RECIPE" = "10/60/" ]; then
   done
 fi
 train_one() {
-  local variant=$1
-  [ -f "$CKPT_DIR/$variant.pt" ] && return 0
+  local variant=$1 done_epochs resume=()
+  # the checkpoint is rewritten after every epoch, so a file on disk may be an interrupted run
+  done_epochs=$($PY -c 'import json, sys; print(json.load(open(sys.argv[1])).get("epochs_done", 0))' \
+    "$CKPT_DIR/$variant.json" 2>/dev/null || echo 0)
+  [ "$done_epochs" -ge "$EPOCHS" ] && return 0
+  [ "$done_epochs" -gt 0 ] && resume=(--resume)
   # shellcheck disable=SC2086  # RECIPE is a list of flags
   $PY prfusion_cli.py train --config "$variant" --out "$CKPT_DIR/$variant.pt" --epochs "$EPOCHS" \
-    --steps-per-epoch "$STEPS" --threads 1 $RECIPE > "var/log/ablate-$variant.log" 2>&1
+    --steps-per-epoch "$STEPS" --threads 1 "${resume[@]}" $RECIPE >> "var/log/ablate-$variant.log" 2>&1
   echo "$variant: $(tail -n 1 "var/log/ablate-$variant.log")"
 }
 export -f train_one

@@ -51,3 +51,13 @@ def test_out_whose_sidecar_would_overwrite_the_config_is_refused(tmp_path):
         check_paths(str(config), tmp_path / "exp.pt")
     check_paths(str(tmp_path / "exp.config.json"), tmp_path / "exp.pt")
     check_paths("prfusion++", tmp_path / "prfusion++.pt")
+
+
+def test_equally_named_checkpoints_in_different_folders_keep_separate_resume_states(tmp_path, monkeypatch):
+    from model.train import resume_path
+
+    shipped, second_seed = tmp_path / "checkpoints" / "prfusion++.pt", tmp_path / "seeds" / "prfusion++.pt"
+    assert resume_path(shipped) != resume_path(second_seed)
+    monkeypatch.chdir(tmp_path)
+    assert resume_path(shipped) == resume_path(shipped.relative_to(tmp_path))  # the same file, however named
+    assert resume_path(shipped).name.startswith("prfusion++-")
