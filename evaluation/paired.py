@@ -51,7 +51,8 @@ def mcnemar_exact_p(wins: int, losses: int) -> float:
     n = wins + losses
     if n == 0:
         return 1.0
-    tail = sum(math.comb(n, k) for k in range(min(wins, losses) + 1)) / 2.0**n
+    # integer numerator and denominator: 2.0**n overflows a float past n = 1023
+    tail = sum(math.comb(n, k) for k in range(min(wins, losses) + 1)) / (1 << n)
     return min(1.0, 2.0 * tail)
 
 

@@ -43,6 +43,13 @@ def test_exact_mcnemar_by_hand(wins, losses, p):
     assert mcnemar_exact_p(losses, wins) == pytest.approx(p)  # two-sided
 
 
+def test_exact_mcnemar_for_many_disagreements():
+    """Thousands of disagreements (a weak model over many towns) must not overflow."""
+    assert mcnemar_exact_p(1100, 1100) == pytest.approx(1.0)
+    assert 0.0 <= mcnemar_exact_p(2000, 10) < 1e-300
+    assert mcnemar_exact_p(560, 500) == pytest.approx(0.0700, abs=1e-3)  # normal approx. + continuity
+
+
 def test_wins_and_losses_count_only_the_queries_the_models_disagree_on():
     reference = pooled_hits([_report("a", [0, 1, 0, 3]), _report("b", [0, 0, 2, 3])])
     other = pooled_hits([_report("a", [0, 0, 2, 3]), _report("b", [1, 1, 2, 0])])
