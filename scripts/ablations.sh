@@ -19,7 +19,10 @@ RECIPE=${RECIPE:-}
 PY=${PY:-.venv/bin/python}
 ABLATIONS=${ABLATIONS:-"prfusion++-no-gfm prfusion++-no-ndm prfusion++-vanilla-attn prfusion++-metric-no-ode prfusion++-no-activation prfusion++-gfm-add prfusion++-no-lfm"}
 mkdir -p "$CKPT_DIR" var/log
-if [ "$EPOCHS/$STEPS/$RECIPE" = "10/60/" ]; then
+# the shipped five's budget, as their sidecar records it
+SHIPPED_BUDGET=$($PY -c 'import json; s = json.load(open("model/checkpoints/prfusion++.json"))["settings"]
+print(s["epochs"], s["steps_per_epoch"], sep="/")')
+if [ "$EPOCHS/$STEPS" = "$SHIPPED_BUDGET" ] && [ -z "$RECIPE" ]; then
   for pair in prfusion++:prfusion++ prfusion++-no-lfm:prfusion; do
     row=${pair%%:*} shipped=${pair#*:}
     [ -f "$CKPT_DIR/$row.pt" ] && continue
