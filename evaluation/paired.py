@@ -9,7 +9,8 @@ of wins against losses; queries both get right or both miss say nothing about wh
 A query's top-1 is right when its first result lies within the report's positive threshold of the
 query (`evaluation.report.top1_hits`, what `recompute_ar1` counts); queries with no database frame that
 close are left out, as the protocol skips them. Reports of several towns pool: queries are matched by
-(dataset, run, frame).
+(dataset, run, frame). The same test runs on towns scored in-process: `python -m model.evaluate --hits DIR`
+writes one file of hits per checkpoint and town, and those files stand in for reports here.
 
     R=var/results/report
     python -m evaluation.paired --reference prfusion++ \\
@@ -32,11 +33,19 @@ import numpy as np
 from evaluation.report import QueryKey, top1_hits
 
 
+def report_hits(report: Mapping[str, Any]) -> dict[QueryKey, bool]:
+    """The top-1 hits of an HTTP `report.json`, or of a `python -m model.evaluate --hits` file (which
+    lists them as [dataset, run, frame, hit])."""
+    if "hits" in report:
+        return {(str(d), str(run), str(frame)): bool(hit) for d, run, frame, hit in report["hits"]}
+    return top1_hits(report)
+
+
 def pooled_hits(reports: Iterable[Mapping[str, Any]]) -> dict[QueryKey, bool]:
     """The hits of several reports (one per town); a query met twice is a mistake, not a vote."""
     pooled: dict[QueryKey, bool] = {}
     for report in reports:
-        hits = top1_hits(report)
+        hits = report_hits(report)
         if overlap := pooled.keys() & hits.keys():
             raise ValueError(
                 f"{len(overlap)} queries appear in two reports of one model, e.g. {min(overlap)}"
@@ -117,7 +126,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "models",
         nargs="+",
-        help="LABEL=REPORT.json[,REPORT.json...] (one report per town, same towns for all)",
+        help="LABEL=REPORT.json[,REPORT.json...] (one report or model.evaluate --hits file per town, "
+        "same towns for all)",
     )
     parser.add_argument("--reference", required=True, help="the LABEL every other model is compared with")
     parser.add_argument("--json", action="store_true", help="print the results as JSON instead of a table")

@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from model.embedder import Embedder
 from model.network import block_columns
-from model.recall import one_percent_n, recall_at_n
+from model.recall import one_percent_n, recall_at_n, top1_hits
 from synth.frame import CONDITIONS, Dataset
 from synth.readers.synthtown import read_synthtown
 
@@ -45,19 +45,46 @@ def weigh_blocks(desc: np.ndarray, columns: dict[str, slice], weights: dict[str,
 
 
 @dataclass
+class QueryEmbeddings:
+    """One query run's descriptors and positions, with the names a paired test matches queries by."""
+
+    run: str
+    condition: str
+    frame_ids: list[str]
+    desc: np.ndarray
+    xy: np.ndarray
+
+
+@dataclass
 class TownEmbeddings:
     """One checkpoint's descriptors of a town: its database run and every query run."""
 
+    name: str
     db_desc: np.ndarray
     db_xy: np.ndarray
-    queries: list[tuple[str, np.ndarray, np.ndarray]]  # (condition, descriptors, xy)
+    queries: list[QueryEmbeddings]
     threshold_m: float
 
 
 def embed_town(embedder: Embedder, dataset: Dataset, use_calib: bool = True) -> TownEmbeddings:
     db_desc, db_xy = embed_run(embedder, dataset.database_runs[0], use_calib)
-    queries = [(run.condition, *embed_run(embedder, run, use_calib)) for run in dataset.query_runs]
-    return TownEmbeddings(db_desc, db_xy, queries, dataset.positive_threshold_m)
+    queries = [
+        QueryEmbeddings(run.name, run.condition, list(run.frame_ids), *embed_run(embedder, run, use_calib))
+        for run in dataset.query_runs
+    ]
+    return TownEmbeddings(dataset.name, db_desc, db_xy, queries, dataset.positive_threshold_m)
+
+
+def query_hits(town: TownEmbeddings) -> list[list]:
+    """[dataset, run, frame, top-1 right] of every scored query: what `evaluation.paired` compares two
+    checkpoints by (keys as in the HTTP reports)."""
+    rows = []
+    for q in town.queries:
+        hit, scored = top1_hits(town.db_desc, town.db_xy, q.desc, q.xy, town.threshold_m)
+        rows += [
+            [town.name, q.run, f, bool(h)] for f, h, s in zip(q.frame_ids, hit, scored, strict=True) if s
+        ]
+    return rows
 
 
 def score(
@@ -74,7 +101,7 @@ def score(
         return weigh_blocks(desc, columns, block_weights) if block_weights else desc
 
     db_desc = weighed(town.db_desc)
-    queries = [(condition, weighed(desc), xy) for condition, desc, xy in town.queries]
+    queries = [(q.condition, weighed(q.desc), q.xy) for q in town.queries]
     n1 = one_percent_n(len(db_desc))
     per_condition, r1_pct = {}, []
     for condition, q_desc, q_xy in queries:
@@ -160,6 +187,18 @@ def town_summary(rows_by_town: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
+def write_hits(out: Path, checkpoint: Path, embedder: Embedder, town: TownEmbeddings) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "checkpoint": str(checkpoint),
+        "variant": embedder.variant,
+        "checkpoint_sha256": embedder.checkpoint_sha256,
+        "dataset": town.name,
+        "hits": query_hits(town),
+    }
+    out.write_text(json.dumps(payload) + "\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__)
     parser.add_argument(
@@ -168,6 +207,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoints", type=Path, nargs="+", required=True)
     parser.add_argument("--no-rig-too", action="store_true", help="also score LFM variants without a rig")
     parser.add_argument("--out", type=Path, help="write the rows as JSON here")
+    parser.add_argument(
+        "--hits",
+        type=Path,
+        metavar="DIR",
+        help="write every query's top-1 hit to DIR/<checkpoint stem>-<town>.json (calibrated, unweighted "
+        "rows), for `python -m evaluation.paired`",
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--blocks", action="store_true", help="also score each descriptor block on its own")
     parser.add_argument(
@@ -182,13 +228,17 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     started = time.time()
     embedders = [Embedder.load(path) for path in args.checkpoints]
+    if args.hits and len({p.stem for p in args.checkpoints}) < len(args.checkpoints):
+        parser.error("--hits names files by checkpoint stem: give checkpoints with different file names")
     rows_by_town: dict[str, list[dict]] = {}
     for dataset_dir in args.dataset:
         dataset = read_synthtown(dataset_dir)
         rows = []
-        for embedder in embedders:
+        for path, embedder in zip(args.checkpoints, embedders, strict=True):
             for use_calib in (True, False) if args.no_rig_too and embedder.uses_calibration else (True,):
                 town = embed_town(embedder, dataset, use_calib)
+                if args.hits and use_calib:
+                    write_hits(args.hits / f"{path.stem}-{dataset.name}.json", path, embedder, town)
                 names = set(block_columns(embedder.config))
                 weight_sets = [w for w in args.block_weights if set(w) <= names and len(names) > 1]
                 for weights in [None, *weight_sets]:

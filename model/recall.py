@@ -9,6 +9,18 @@ from __future__ import annotations
 import numpy as np
 
 
+def _ranked_hits(
+    db_desc: np.ndarray, db_xy: np.ndarray, q_desc: np.ndarray, q_xy: np.ndarray, threshold_m: float, n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Q×n: whether each query's k-th nearest database descriptor lies within ``threshold_m``; and Q:
+    whether the query has any database frame that close (queries without one are not scored)."""
+    place = np.linalg.norm(q_xy[:, None, :2] - db_xy[None, :, :2], axis=-1)
+    has_positive = (place <= threshold_m).any(axis=1)
+    d = np.linalg.norm(q_desc[:, None, :] - db_desc[None, :, :], axis=-1)
+    ranked = np.argsort(d, axis=1, kind="stable")[:, : min(n, len(db_desc))]
+    return np.take_along_axis(place, ranked, axis=1) <= threshold_m, has_positive
+
+
 def recall_at_n(
     db_desc: np.ndarray,
     db_xy: np.ndarray,
@@ -19,18 +31,22 @@ def recall_at_n(
 ) -> tuple[np.ndarray, int]:
     """Recall@1..max_n (percent) over queries that have a database frame within ``threshold_m``,
     and how many such queries there were."""
-    place = np.linalg.norm(q_xy[:, None, :2] - db_xy[None, :, :2], axis=-1)
-    has_positive = (place <= threshold_m).any(axis=1)
+    hit, has_positive = _ranked_hits(db_desc, db_xy, q_desc, q_xy, threshold_m, max_n)
     if not has_positive.any():
         return np.full(max_n, np.nan), 0
-    d = np.linalg.norm(q_desc[:, None, :] - db_desc[None, :, :], axis=-1)
-    n = min(max_n, len(db_desc))
-    ranked = np.argsort(d, axis=1, kind="stable")[:, :n]
-    hit = np.take_along_axis(place, ranked, axis=1) <= threshold_m
     first_hit = np.where(hit.any(axis=1), hit.argmax(axis=1), max_n)
     valid = first_hit[has_positive]
     curve = np.array([(valid < k).mean() * 100.0 for k in range(1, max_n + 1)])
     return curve, int(has_positive.sum())
+
+
+def top1_hits(
+    db_desc: np.ndarray, db_xy: np.ndarray, q_desc: np.ndarray, q_xy: np.ndarray, threshold_m: float = 25.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per query: whether its top-1 lies within ``threshold_m``, and whether it has a database frame that
+    close at all (Recall@1 scores only those); the raw material of a paired test between two models."""
+    hit, has_positive = _ranked_hits(db_desc, db_xy, q_desc, q_xy, threshold_m, 1)
+    return hit[:, 0] & has_positive, has_positive
 
 
 def one_percent_n(db_size: int) -> int:

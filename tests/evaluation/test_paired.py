@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from evaluation.paired import PairedResult, compare, main, mcnemar_exact_p, pooled_hits
+from evaluation.paired import PairedResult, compare, main, mcnemar_exact_p, pooled_hits, report_hits
 from evaluation.report import top1_hits
 
 DATABASE = [{"place_id": f"db{i}", "run": "db", "frame": str(i), "x": 30.0 * i, "y": 0.0} for i in range(4)]
@@ -32,6 +32,14 @@ def _report(town: str, top1: list[int | None]) -> dict:
 def test_top1_hits_skip_queries_without_a_positive_and_count_empty_answers_as_misses():
     hits = top1_hits(_report("a", [0, 2, None, 3, 0]))
     assert hits == {("a", "q_sun", str(k)): hit for k, hit in enumerate([True, False, False, True])}
+
+
+def test_hits_files_of_model_evaluate_read_like_reports():
+    """`python -m model.evaluate --hits` lists [dataset, run, frame, hit]; queries keep a report's keys."""
+    report = _report("a", [0, 2, 2, 3, 0])
+    listed = [[d, run, frame, hit] for (d, run, frame), hit in top1_hits(report).items()]
+    assert report_hits({"dataset": "a", "hits": listed}) == report_hits(report) == top1_hits(report)
+    assert sum(report_hits(report).values()) == 3 and len(listed) == 4  # the fifth has no positive
 
 
 @pytest.mark.parametrize(

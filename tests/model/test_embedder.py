@@ -183,6 +183,39 @@ def test_offline_evaluation_scores_block_reweighings_from_the_same_embeddings(tm
     assert "| late-fusion [2d=0.5,3d=1] |" in capsys.readouterr().out
 
 
+def test_offline_evaluation_writes_per_query_hits_for_the_paired_test(tmp_path, capsys):
+    """`--hits DIR`: every scored query's top-1 hit per checkpoint and town, keyed as the HTTP reports are;
+    the hits of a run average to the row's R@1, and `evaluation.paired` reads the files."""
+    from evaluation_testdata import write_tiny_dataset
+
+    from evaluation.paired import main as paired_main
+    from model.evaluate import main
+
+    for name, seed in (("a", 1), ("b", 2)):
+        init_checkpoint(tmp_path / f"{name}.pt", "points", TINY, seed=seed)
+    town = write_tiny_dataset(tmp_path / "town")
+    ckpts = [str(tmp_path / "a.pt"), str(tmp_path / "b.pt")]
+    args = ["--dataset", str(town), "--checkpoints", *ckpts, "--threads", "1"]
+    assert main([*args, "--hits", str(tmp_path / "hits"), "--out", str(tmp_path / "rows.json")]) == 0
+    rows = json.loads((tmp_path / "rows.json").read_text())["rows"]
+    files = {p.stem: json.loads(p.read_text()) for p in (tmp_path / "hits").glob("*.json")}
+    assert set(files) == {"a-town", "b-town"}
+    for row, name in zip(rows, ("a", "b"), strict=True):
+        hits = files[f"{name}-town"]["hits"]
+        assert {d for d, *_ in hits} == {"town"} and len({(r, f) for _, r, f, _ in hits}) == len(hits)
+        by_run: dict[str, list[bool]] = {}
+        for _, run, _, hit in hits:
+            by_run.setdefault(run, []).append(hit)
+        r1 = sorted(round(100.0 * float(np.mean(h)), 1) for h in by_run.values())
+        assert r1 == sorted(row["r1"].values())
+    capsys.readouterr()
+    assert paired_main(["--reference", "a", *(f"{n}={tmp_path / 'hits' / n}-town.json" for n in "ab")]) == 0
+    n = len(files["a-town"]["hits"])
+    assert f"| b | {n} |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # two checkpoints of one stem would write one file
+        main([*args[:3], ckpts[0], ckpts[0], "--hits", str(tmp_path / "hits2")])
+
+
 def test_weigh_blocks_unit_normalises_and_scales_each_block():
     from model.evaluate import weigh_blocks
 

@@ -6,7 +6,7 @@ from model.augment import augment_image, augment_points
 from model.data import PairSampler, TownFrames
 from model.geometry import project_points
 from model.losses import batch_hard_triplet_loss, pairwise_distances
-from model.recall import one_percent_n, recall_at_n
+from model.recall import one_percent_n, recall_at_n, top1_hits
 
 
 def test_batch_hard_triplet_loss_hand_computed():
@@ -41,6 +41,8 @@ def test_recall_hand_computed():
     curve, n = recall_at_n(db_desc, db_xy, q_desc, q_xy, 25.0, 3)
     assert n == 2 and curve.tolist() == [50.0, 100.0, 100.0]
     assert one_percent_n(40) == 1 and one_percent_n(460) == 5
+    hit, scored = top1_hits(db_desc, db_xy, q_desc, q_xy, 25.0)
+    assert hit.tolist() == [True, False, False] and scored.tolist() == [True, True, False]
 
 
 def _town():
