@@ -23,6 +23,14 @@ def _figure(width: float = 5.0, height: float = 3.6):
     return fig, fig.subplots()
 
 
+def recall_ylim(values: list[float]) -> tuple[float, float]:
+    """The recall axis from a round 5 % below the lowest value to 100 %: models at 98-100 % are told
+    apart, and an axis that starts above 0 is labelled as such by its ticks."""
+    finite = [v for v in values if np.isfinite(v)]
+    low = min(finite, default=0.0)
+    return max(0.0, 5.0 * np.floor((low - 1.0) / 5.0)), 100.5
+
+
 def _save(fig: Figure, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -32,10 +40,14 @@ def _save(fig: Figure, path: Path) -> Path:
 def plot_ar_curve(reports: Reports, path: Path) -> Path:
     """AR@N against N (N = 1..25)."""
     fig, ax = _figure()
+    plotted: list[float] = []
     for label, report in reports.items():
         ns = [int(n) for n in report["AR@N"]]
-        ax.plot(ns, [_value(v) for v in report["AR@N"].values()], marker="o", markersize=3, label=label)
-    ax.set(xlabel="N (top-N retrievals)", ylabel="AR@N (%)", title="Average Recall@N", ylim=(0, 100.5))
+        plotted += [_value(v) for v in report["AR@N"].values()]
+        ax.plot(ns, plotted[-len(ns) :], marker="o", markersize=3, label=label)
+    ax.set(
+        xlabel="N (top-N retrievals)", ylabel="AR@N (%)", title="Average Recall@N", ylim=recall_ylim(plotted)
+    )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)
@@ -44,17 +56,16 @@ def plot_ar_curve(reports: Reports, path: Path) -> Path:
 def plot_threshold(reports: Reports, path: Path) -> Path:
     """AR@1 against the positive threshold (10–25 m)."""
     fig, ax = _figure()
+    plotted: list[float] = []
     for label, report in reports.items():
         curve = report["AR@1_vs_threshold"]
-        ax.plot(
-            [float(t) for t in curve],
-            [_value(v) for v in curve.values()],
-            marker="o",
-            markersize=3,
-            label=label,
-        )
+        plotted += [_value(v) for v in curve.values()]
+        ax.plot([float(t) for t in curve], plotted[-len(curve) :], marker="o", markersize=3, label=label)
     ax.set(
-        xlabel="positive threshold (m)", ylabel="AR@1 (%)", title="AR@1 against threshold", ylim=(0, 100.5)
+        xlabel="positive threshold (m)",
+        ylabel="AR@1 (%)",
+        title="AR@1 against threshold",
+        ylim=recall_ylim(plotted),
     )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -62,31 +73,36 @@ def plot_threshold(reports: Reports, path: Path) -> Path:
 
 
 def plot_conditions(reports: Reports, path: Path) -> Path:
-    """Per-condition R@1 bars, one bar group per condition, one bar per model."""
+    """Per-condition R@1, one marker per model in each condition's column (a dot plot, not bars: the
+    axis starts near the lowest value, and a bar that does not start at 0 misleads)."""
     conditions: list[str] = []
     for report in reports.values():
         conditions += [c for c in report["R@1_by_condition"] if c not in conditions]
-    fig, ax = _figure(max(5.0, 0.9 * len(conditions) * max(1, len(reports))))
-    width = 0.8 / max(1, len(reports))
+    fig, ax = _figure(min(10.0, max(5.0, 1.1 * len(conditions) + 2.5)))
+    spread = 0.6 / max(1, len(reports))
     x = np.arange(len(conditions))
+    plotted: list[float] = []
     for i, (label, report) in enumerate(reports.items()):
         values = [_value(report["R@1_by_condition"].get(c)) for c in conditions]
-        ax.bar(x + i * width - 0.4 + width / 2, values, width, label=label)
+        plotted += values
+        ax.plot(x + (i - (len(reports) - 1) / 2) * spread, values, "o", markersize=5, label=label)
     ax.set_xticks(x, [c or "(none)" for c in conditions])
-    ax.set(ylabel="R@1 (%)", title="R@1 by condition", ylim=(0, 100.5))
+    ax.set(ylabel="R@1 (%)", title="R@1 by condition", ylim=recall_ylim(plotted))
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="lower left")
     return _save(fig, path)
 
 
 def plot_noise(reports: Reports, path: Path) -> Path:
     """AR@1 against the image Gaussian-noise intensity α."""
     fig, ax = _figure()
+    plotted: list[float] = []
     for label, report in reports.items():
         points = report.get("robustness", {}).get("image_noise", [])
-        ax.plot([p["alpha"] for p in points], [_value(p["AR@1"]) for p in points], marker="o", label=label)
+        plotted += [_value(p["AR@1"]) for p in points]
+        ax.plot([p["alpha"] for p in points], plotted[len(plotted) - len(points) :], marker="o", label=label)
     ax.set(xlabel="noise intensity α (image in [0, 1])", ylabel="AR@1 (%)", title="Image Gaussian noise")
-    ax.set_ylim(0, 100.5)
+    ax.set_ylim(*recall_ylim(plotted))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)
@@ -96,13 +112,15 @@ def plot_extrinsic(reports: Reports, path: Path) -> Path:
     """AR@1 over the (t_e, r_e) extrinsic-error grid, in the order the grid was run."""
     fig, ax = _figure(6.0)
     ticks: list[str] = []
+    plotted: list[float] = []
     for label, report in reports.items():
         points = report.get("robustness", {}).get("extrinsic", [])
         ticks = ticks if len(ticks) >= len(points) else [f"{p['t_e']:g} m\n{p['r_e_deg']:g}°" for p in points]
-        ax.plot(range(len(points)), [_value(p["AR@1"]) for p in points], marker="o", label=label)
+        plotted += [_value(p["AR@1"]) for p in points]
+        ax.plot(range(len(points)), plotted[len(plotted) - len(points) :], marker="o", label=label)
     ax.set_xticks(range(len(ticks)), ticks, fontsize=7)
     ax.set(xlabel="extrinsic error (t_e, r_e)", ylabel="AR@1 (%)", title="Extrinsic calibration error")
-    ax.set_ylim(0, 100.5)
+    ax.set_ylim(*recall_ylim(plotted))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(fig, path)

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from evaluation.plots import write_plots
+from evaluation.plots import recall_ylim, write_plots
 from evaluation.report import (
     compare_main,
     recompute_ar1,
@@ -99,6 +99,22 @@ def test_unknown_place_ids_count_as_misses():
     s = summarize(DATABASE, queries, curve_n=2)
     assert s["unknown_place_ids"] == 1
     assert s["AR@N"] == {"1": 0.0, "2": 100.0}
+
+
+def test_recall_axes_start_near_the_lowest_value_so_close_models_can_be_told_apart():
+    assert recall_ylim([98.9, 99.7, float("nan")]) == (95.0, 100.5)
+    assert recall_ylim([33.8, 99.0]) == (30.0, 100.5)
+    assert recall_ylim([0.5, 10.0]) == recall_ylim([]) == (0.0, 100.5)
+
+
+def test_condition_plot_stays_readable_with_many_models(tmp_path):
+    """Eight models (the ablation table) once made a 40-inch-wide bar chart."""
+    from matplotlib.image import imread
+
+    report = {**summarize(DATABASE, QUERIES), "database": DATABASE, "queries": QUERIES}
+    names = write_plots(tmp_path, {f"model-{i}": report for i in range(8)})
+    height, width = imread(tmp_path / "r1_by_condition.png").shape[:2]
+    assert "r1_by_condition.png" in names and width <= 10 * 110 and height < width
 
 
 def test_report_files_markdown_and_plots(tmp_path):
