@@ -16,6 +16,8 @@ writes one file of hits per checkpoint and town, and those files stand in for re
     python -m evaluation.paired --reference prfusion++ \\
         prfusion++=$R-prfusion++-3001/report.json,$R-prfusion++-3002/report.json \\
         late-fusion=$R-late-fusion-3001/report.json,$R-late-fusion-3002/report.json
+    python -m model.evaluate --dataset TOWN... --checkpoints model/checkpoints/*.pt --hits var/hits
+    python -m evaluation.paired --reference prfusion++ --hits-dir var/hits
 """
 
 from __future__ import annotations
@@ -125,9 +127,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument(
         "models",
-        nargs="+",
+        nargs="*",
         help="LABEL=REPORT.json[,REPORT.json...] (one report or model.evaluate --hits file per town, "
         "same towns for all)",
+    )
+    parser.add_argument(
+        "--hits-dir",
+        type=Path,
+        help="also every `python -m model.evaluate --hits` file in this folder, labelled by checkpoint stem",
     )
     parser.add_argument("--reference", required=True, help="the LABEL every other model is compared with")
     parser.add_argument("--json", action="store_true", help="print the results as JSON instead of a table")
@@ -138,6 +145,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not sep or not paths:
             parser.error(f"expected LABEL=REPORT.json[,REPORT.json...], got {item!r}")
         hits[label] = pooled_hits(json.loads(Path(p).read_text()) for p in paths.split(","))
+    if args.hits_dir:
+        by_checkpoint: dict[str, list[dict[str, Any]]] = {}
+        for path in sorted(args.hits_dir.glob("*.json")):
+            payload = json.loads(path.read_text())
+            by_checkpoint.setdefault(Path(payload["checkpoint"]).stem, []).append(payload)
+        hits.update({label: pooled_hits(files) for label, files in by_checkpoint.items()})
+    if not hits:
+        parser.error("nothing to compare: give LABEL=REPORT.json... or --hits-dir")
     if args.reference not in hits:
         parser.error(f"--reference {args.reference!r} is none of the labels {', '.join(hits)}")
     results = [

@@ -211,7 +211,10 @@ def test_offline_evaluation_writes_per_query_hits_for_the_paired_test(tmp_path, 
     capsys.readouterr()
     assert paired_main(["--reference", "a", *(f"{n}={tmp_path / 'hits' / n}-town.json" for n in "ab")]) == 0
     n = len(files["a-town"]["hits"])
-    assert f"| b | {n} |" in capsys.readouterr().out
+    table = capsys.readouterr().out
+    assert f"| b | {n} |" in table
+    assert paired_main(["--reference", "a", "--hits-dir", str(tmp_path / "hits")]) == 0
+    assert capsys.readouterr().out == table  # labelled by checkpoint stem
     with pytest.raises(SystemExit):  # two checkpoints of one stem would write one file
         main([*args[:3], ckpts[0], ckpts[0], "--hits", str(tmp_path / "hits2")])
 
