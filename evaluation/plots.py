@@ -43,8 +43,9 @@ def plot_ar_curve(reports: Reports, path: Path) -> Path:
     plotted: list[float] = []
     for label, report in reports.items():
         ns = [int(n) for n in report["AR@N"]]
-        plotted += [_value(v) for v in report["AR@N"].values()]
-        ax.plot(ns, plotted[-len(ns) :], marker="o", markersize=3, label=label)
+        values = [_value(v) for v in report["AR@N"].values()]
+        plotted += values
+        ax.plot(ns, values, marker="o", markersize=3, label=label)
     ax.set(
         xlabel="N (top-N retrievals)", ylabel="AR@N (%)", title="Average Recall@N", ylim=recall_ylim(plotted)
     )
@@ -59,8 +60,9 @@ def plot_threshold(reports: Reports, path: Path) -> Path:
     plotted: list[float] = []
     for label, report in reports.items():
         curve = report["AR@1_vs_threshold"]
-        plotted += [_value(v) for v in curve.values()]
-        ax.plot([float(t) for t in curve], plotted[-len(curve) :], marker="o", markersize=3, label=label)
+        values = [_value(v) for v in curve.values()]
+        plotted += values
+        ax.plot([float(t) for t in curve], values, marker="o", markersize=3, label=label)
     ax.set(
         xlabel="positive threshold (m)",
         ylabel="AR@1 (%)",
@@ -99,8 +101,9 @@ def plot_noise(reports: Reports, path: Path) -> Path:
     plotted: list[float] = []
     for label, report in reports.items():
         points = report.get("robustness", {}).get("image_noise", [])
-        plotted += [_value(p["AR@1"]) for p in points]
-        ax.plot([p["alpha"] for p in points], plotted[len(plotted) - len(points) :], marker="o", label=label)
+        values = [_value(p["AR@1"]) for p in points]
+        plotted += values
+        ax.plot([p["alpha"] for p in points], values, marker="o", label=label)
     ax.set(xlabel="noise intensity α (image in [0, 1])", ylabel="AR@1 (%)", title="Image Gaussian noise")
     ax.set_ylim(*recall_ylim(plotted))
     ax.grid(alpha=0.3)
@@ -116,8 +119,9 @@ def plot_extrinsic(reports: Reports, path: Path) -> Path:
     for label, report in reports.items():
         points = report.get("robustness", {}).get("extrinsic", [])
         ticks = ticks if len(ticks) >= len(points) else [f"{p['t_e']:g} m\n{p['r_e_deg']:g}°" for p in points]
-        plotted += [_value(p["AR@1"]) for p in points]
-        ax.plot(range(len(points)), plotted[len(plotted) - len(points) :], marker="o", label=label)
+        values = [_value(p["AR@1"]) for p in points]
+        plotted += values
+        ax.plot(range(len(points)), values, marker="o", label=label)
     ax.set_xticks(range(len(ticks)), ticks, fontsize=7)
     ax.set(xlabel="extrinsic error (t_e, r_e)", ylabel="AR@1 (%)", title="Extrinsic calibration error")
     ax.set_ylim(*recall_ylim(plotted))
