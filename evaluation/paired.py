@@ -18,6 +18,10 @@ writes one file of hits per checkpoint and town, and those files stand in for re
         late-fusion=$R-late-fusion-3001/report.json,$R-late-fusion-3002/report.json
     python -m model.evaluate --dataset TOWN... --checkpoints model/checkpoints/*.pt --hits var/hits
     python -m evaluation.paired --reference prfusion++ --hits-dir var/hits
+
+`--hits-dir` repeats: each folder holds the same models trained with another seed, and every (folder,
+query) pair counts once, so the test pools the seeds (`hits_folder`). Per-seed tables say whether one
+seed carries the pooled result.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +59,25 @@ def pooled_hits(reports: Iterable[Mapping[str, Any]]) -> dict[QueryKey, bool]:
             )
         pooled.update(hits)
     return pooled
+
+
+def hits_folder(folder: Path, tag: str | None = None) -> dict[str, dict[QueryKey, bool]]:
+    """Every `python -m model.evaluate --hits` file in ``folder``, pooled per checkpoint stem. With a
+    ``tag`` each query's dataset reads ``tag/dataset``, so folders of other training seeds pool with it
+    as further queries instead of colliding with it."""
+    by_checkpoint: dict[str, list[dict[str, Any]]] = {}
+    for path in sorted(folder.glob("*.json")):
+        payload = json.loads(path.read_text())
+        by_checkpoint.setdefault(Path(payload["checkpoint"]).stem, []).append(payload)
+    if not by_checkpoint:
+        raise ValueError(f"{folder} holds no hits files (write them with python -m model.evaluate --hits)")
+    pooled = {label: pooled_hits(files) for label, files in by_checkpoint.items()}
+    if tag is None:
+        return pooled
+    return {
+        label: {(f"{tag}/{d}", run, frame): hit for (d, run, frame), hit in hits.items()}
+        for label, hits in pooled.items()
+    }
 
 
 def mcnemar_exact_p(wins: int, losses: int) -> float:
@@ -134,7 +158,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--hits-dir",
         type=Path,
-        help="also every `python -m model.evaluate --hits` file in this folder, labelled by checkpoint stem",
+        action="append",
+        default=[],
+        help="also every `python -m model.evaluate --hits` file in this folder, labelled by checkpoint stem; "
+        "repeat it for folders of other training seeds of the same models, which pool as further queries",
     )
     parser.add_argument("--reference", required=True, help="the LABEL every other model is compared with")
     parser.add_argument("--json", action="store_true", help="print the results as JSON instead of a table")
@@ -145,12 +172,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not sep or not paths:
             parser.error(f"expected LABEL=REPORT.json[,REPORT.json...], got {item!r}")
         hits[label] = pooled_hits(json.loads(Path(p).read_text()) for p in paths.split(","))
-    if args.hits_dir:
-        by_checkpoint: dict[str, list[dict[str, Any]]] = {}
-        for path in sorted(args.hits_dir.glob("*.json")):
-            payload = json.loads(path.read_text())
-            by_checkpoint.setdefault(Path(payload["checkpoint"]).stem, []).append(payload)
-        hits.update({label: pooled_hits(files) for label, files in by_checkpoint.items()})
+    try:
+        folders = [hits_folder(f, tag=str(f) if len(args.hits_dir) > 1 else None) for f in args.hits_dir]
+    except ValueError as error:
+        parser.error(str(error))
+    if len(folders) == 1:
+        hits.update(folders[0])
+    elif folders:
+        if hits:
+            parser.error("several --hits-dir pool seeds: give no LABEL=REPORT.json beside them")
+        labels = set.intersection(*(set(f) for f in folders))
+        if dropped := set.union(*(set(f) for f in folders)) - labels:
+            print(f"left out (not in every --hits-dir): {', '.join(sorted(dropped))}", file=sys.stderr)
+        hits = {label: {k: v for f in folders for k, v in f[label].items()} for label in sorted(labels)}
     if not hits:
         parser.error("nothing to compare: give LABEL=REPORT.json... or --hits-dir")
     if args.reference not in hits:

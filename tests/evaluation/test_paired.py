@@ -90,3 +90,37 @@ def test_command_pools_towns_and_prints_one_row_per_other_model(tmp_path, capsys
     assert (row["wins"], row["losses"], row["p_value"]) == (3, 0, 0.25)
     with pytest.raises(SystemExit):
         main(["--reference", "nobody", *args])
+
+
+def _hits_file(folder, checkpoint: str, town: str, right: list[bool]) -> None:
+    folder.mkdir(exist_ok=True)
+    hits = [[town, "q_sun", f"{k:06d}", hit] for k, hit in enumerate(right)]
+    payload = {"checkpoint": f"ckpts/{checkpoint}.pt", "dataset": town, "hits": hits}
+    (folder / f"{checkpoint}-{town}.json").write_text(json.dumps(payload))
+
+
+def test_hits_dirs_of_two_seeds_pool_as_further_queries(tmp_path, capsys):
+    """Each --hits-dir is one training seed: the same queries count once per folder, so wins and losses
+    add up over seeds; a model missing from a folder is left out, not compared on fewer queries."""
+    seed0, seed1 = tmp_path / "s0", tmp_path / "s1"
+    _hits_file(seed0, "ref", "a", [True, True, True, False])
+    _hits_file(seed0, "x", "a", [False, True, True, True])  # 1 win, 1 loss
+    _hits_file(seed1, "ref", "a", [True, True, True, True])
+    _hits_file(seed1, "x", "a", [False, False, True, True])  # 2 wins
+    _hits_file(seed1, "only-seed1", "a", [True, True, True, True])
+    assert main(["--reference", "ref", "--json", "--hits-dir", str(seed0)]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert (row["queries"], row["wins"], row["losses"]) == (4, 1, 1)
+    assert main(["--reference", "ref", "--json", "--hits-dir", str(seed0), "--hits-dir", str(seed1)]) == 0
+    out = capsys.readouterr()
+    (row,) = json.loads(out.out)
+    assert (row["other"], row["queries"], row["reference_right"], row["wins"], row["losses"]) == (
+        "x",
+        8,
+        7,
+        3,
+        1,
+    )
+    assert "only-seed1" in out.err
+    with pytest.raises(SystemExit):  # an empty folder is an error a person can act on
+        main(["--reference", "ref", "--hits-dir", str(tmp_path / "empty")])
