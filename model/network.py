@@ -62,6 +62,10 @@ class PlaceNet(nn.Module):
             if config["fusion_zero_init"]:
                 self._zero_fusion_branches()
 
+    def fusion_modules(self) -> list[nn.Module]:
+        """The GFMs, LFM and NDM this config builds (none for the baselines)."""
+        return [m for m in (self.gfm_in, self.lfm, self.ndm, self.gfm_out) if m is not None]
+
     def _zero_fusion_branches(self) -> None:
         """Zero the last layer of each fusion residual branch: at initialisation every fusion module is
         the identity on F2D / F3D (config ``fusion_zero_init``)."""

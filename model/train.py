@@ -61,6 +61,9 @@ TRAIN_DEFAULTS = {
     # clouds). With night / rain / snow pairs from the start (0) the image-only model collapsed (loss =
     # margin, 37 AR@1 on the validation town against 81 with 3 daylight epochs).
     "daylight_epochs": 3,
+    # Learning rate of the fusion modules (GFM, LFM, NDM) as a fraction of "lr". The authors train them at
+    # 1e-4 against 1e-3 for the point backbone (their tools/options.py: fusion_lr, cloud_lr); 1 = one rate.
+    "fusion_lr_scale": 1.0,
     "seed": 0,
 }
 
@@ -76,6 +79,7 @@ CLI_SETTINGS = (
     "seed",
     "daylight_epochs",
     "block_loss_weight",
+    "fusion_lr_scale",
 )
 
 
@@ -166,10 +170,23 @@ def load_town(seed: int, frames: int) -> TownFrames:
     return TownFrames.load(read_synthtown(ensure_town(seed, frames)))
 
 
+def parameter_groups(model: PlaceNet, settings: dict) -> list[dict]:
+    """Optimizer groups: the fusion modules at ``lr x fusion_lr_scale``, the rest at ``lr`` (one group when
+    the scale is 1, so optimizer states saved before the setting existed still resume)."""
+    fusion = [p for module in model.fusion_modules() for p in module.parameters()]
+    if settings["fusion_lr_scale"] == 1.0 or not fusion:
+        return [{"params": list(model.parameters())}]
+    fusion_ids = {id(p) for p in fusion}
+    rest = [p for p in model.parameters() if id(p) not in fusion_ids]
+    return [{"params": rest}, {"params": fusion, "lr": settings["lr"] * settings["fusion_lr_scale"]}]
+
+
 def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -> dict:
     torch.manual_seed(settings["seed"])
     model = PlaceNet(config)
-    optimizer = torch.optim.Adam(model.parameters(), lr=settings["lr"], weight_decay=settings["weight_decay"])
+    optimizer = torch.optim.Adam(
+        parameter_groups(model, settings), lr=settings["lr"], weight_decay=settings["weight_decay"]
+    )
     total_steps = settings["epochs"] * settings["steps_per_epoch"]
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: 0.5 * (1 + math.cos(math.pi * min(step, total_steps) / total_steps))
@@ -301,6 +318,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         dest="block_loss_weight",
         type=float,
         help="weight of the per-modality block losses (default 0.5; 0 = the fused loss only)",
+    )
+    parser.add_argument(
+        "--fusion-lr-scale",
+        dest="fusion_lr_scale",
+        type=float,
+        help="learning rate of GFM / LFM / NDM as a fraction of the others' (default 1; the authors' 0.1)",
     )
     parser.add_argument(
         "--threads",

@@ -28,6 +28,9 @@ def test_the_recipe_defaults_and_their_cli_switches():
         load_config("prfusion++"), _args("--daylight-epochs", "0", "--block-loss-weight", "0")
     )
     assert old["daylight_epochs"] == 0 and old["block_loss_weight"] == 0.0
+    assert s["fusion_lr_scale"] == 1.0
+    slow = training_settings(load_config("prfusion++"), _args("--fusion-lr-scale", "0.1"))
+    assert slow["fusion_lr_scale"] == 0.1
 
 
 def test_training_on_an_evaluation_town_is_refused():

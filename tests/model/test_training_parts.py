@@ -131,3 +131,22 @@ def test_block_losses_score_each_modality_block_on_its_own():
     scaled = desc.clone()
     scaled[:, :4] *= 0.01
     assert float(block_losses(scaled, xy, blocks, on)) == pytest.approx(0.5 * expected, rel=1e-5)
+
+
+def test_fusion_lr_scale_puts_every_fusion_parameter_and_only_those_in_a_slower_group():
+    from model_testdata import TINY
+
+    from model.config import load_config
+    from model.network import PlaceNet
+    from model.train import TRAIN_DEFAULTS, parameter_groups
+
+    net = PlaceNet(load_config("prfusion++", TINY))
+    assert len(parameter_groups(net, TRAIN_DEFAULTS)) == 1  # the default: one rate, old states resume
+    rest, fusion = parameter_groups(net, {**TRAIN_DEFAULTS, "fusion_lr_scale": 0.1})
+    assert fusion["lr"] == pytest.approx(0.1 * TRAIN_DEFAULTS["lr"]) and "lr" not in rest
+    names = {id(p): n for n, p in net.named_parameters()}
+    fusion_names = {names[id(p)] for p in fusion["params"]}
+    assert fusion_names and all(n.split(".")[0] in ("gfm_in", "gfm_out", "lfm", "ndm") for n in fusion_names)
+    assert {names[id(p)] for p in rest["params"]} == set(names.values()) - fusion_names
+    baseline = PlaceNet(load_config("late-fusion", TINY))
+    assert len(parameter_groups(baseline, {**TRAIN_DEFAULTS, "fusion_lr_scale": 0.1})) == 1
