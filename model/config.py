@@ -71,6 +71,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
     # the GeM pools; at equal budget it cost 14 AR@1 points here (docs/MODEL.md), so "context" is the
     # default and "add" the ablation `prfusion++-gfm-add`. Checkpoints without the key were trained "add".
     "gfm_merge": "context",
+    # True: the GFM's sampled and pooled tokens are L2-normalised before its attention (the authors'
+    # use_l2norm_before_fusion), so f_GFM summarises unit-length tokens. False (the shipped models): raw
+    # tokens, and the trained f_GFM outweighs the image tokens it is added to (|f_GFM| 8 against 5.6).
+    "gfm_unit_tokens": False,
     # True: the descriptor is f_GFM || GeM(F2D) || GeM(F3D) as in the paper; False drops f_GFM (experiment).
     "descriptor_gfm": True,
     # True: the last layer of every fusion residual branch (GFM / LFM attention outputs and MLPs, NDM's W_X)
@@ -96,6 +100,7 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "descriptor_fc": False,
     "fusion_zero_init": False,
     "block_weights": None,
+    "gfm_unit_tokens": False,
 }
 
 _HEADS = ("fusion", "late", "image", "points")

@@ -33,9 +33,11 @@ class GlobalFusion(nn.Module):
         tokens_3d: int,
         gate: bool = False,
         merge: str = "add",
+        unit_tokens: bool = False,
     ):
         super().__init__()
         self.merge = merge  # config "gfm_merge" (model/config.py)
+        self.unit_tokens = unit_tokens  # config "gfm_unit_tokens"
         # Optional zero-initialised gates on the broadcast add (config "gfm_gate"); None = the paper's add.
         self.gate_2d = nn.Parameter(torch.zeros(1)) if gate else None
         self.gate_3d = nn.Parameter(torch.zeros(1)) if gate else None
@@ -68,6 +70,8 @@ class GlobalFusion(nn.Module):
             ],
             dim=1,
         )
+        if self.unit_tokens:
+            tokens = nn.functional.normalize(tokens, dim=-1)
         fused = tokens + self.attention(self.norm(tokens))
         f_gfm = self.gem(fused)
         bias_2d = f_gfm if self.gate_2d is None else self.gate_2d * f_gfm

@@ -49,8 +49,8 @@ class PlaceNet(nn.Module):
         if self.head == "fusion":
             att = config["attention"]
             if config["gfm"]:
-                gate, merge = config["gfm_gate"], config["gfm_merge"]
-                gfm_args = (c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"], gate, merge)
+                gate, merge, unit = config["gfm_gate"], config["gfm_merge"], config["gfm_unit_tokens"]
+                gfm_args = (c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"], gate, merge, unit)
                 self.gfm_in = GlobalFusion(*gfm_args)
                 self.gfm_out = GlobalFusion(*gfm_args)
             if config["lfm"]:

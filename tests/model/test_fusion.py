@@ -70,6 +70,21 @@ def test_gfm_merge_add_puts_f_gfm_on_the_skip_path_and_context_does_not():
         assert f_gfm.abs().sum() > 0
 
 
+def test_gfm_unit_tokens_make_f_gfm_blind_to_the_tokens_scale():
+    """With gfm_unit_tokens the attention sees L2-normalised tokens: scaling every token leaves f_GFM as it
+    was (and near unit size); on raw tokens f_GFM grows with them."""
+    torch.manual_seed(0)
+    f2d, f3d = torch.randn(2, 40, 16), torch.randn(2, 50, 16)
+    mask = torch.ones(2, 50, dtype=torch.bool)
+    for unit in (False, True):
+        gfm = GlobalFusion(16, ATT, 4, 4, merge="context", unit_tokens=unit).eval()
+        small, large = gfm(f2d, f3d, mask)[2], gfm(10 * f2d, 10 * f3d, mask)[2]
+        if unit:
+            assert torch.allclose(small, large, atol=1e-5) and small.norm(dim=-1).max() < 4
+        else:
+            assert large.norm(dim=-1).mean() > 5 * small.norm(dim=-1).mean()
+
+
 def _lfm_inputs():
     torch.manual_seed(0)
     rows, cols = 3, 4
