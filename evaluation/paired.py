@@ -189,9 +189,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("nothing to compare: give LABEL=REPORT.json... or --hits-dir")
     if args.reference not in hits:
         parser.error(f"--reference {args.reference!r} is none of the labels {', '.join(hits)}")
-    results = [
-        compare(hits[args.reference], h, label) for label, h in hits.items() if label != args.reference
-    ]
+    try:
+        results = [
+            compare(hits[args.reference], h, label) for label, h in hits.items() if label != args.reference
+        ]
+    except ValueError as error:  # e.g. a model scored on fewer towns than the reference
+        parser.error(str(error))
     if args.json:
         print(json.dumps([{**r.__dict__, "p_value": r.p_value} for r in results], indent=2))
     else:

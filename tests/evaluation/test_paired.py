@@ -124,3 +124,10 @@ def test_hits_dirs_of_two_seeds_pool_as_further_queries(tmp_path, capsys):
     assert "only-seed1" in out.err
     with pytest.raises(SystemExit):  # an empty folder is an error a person can act on
         main(["--reference", "ref", "--hits-dir", str(tmp_path / "empty")])
+
+
+def test_a_model_scored_on_fewer_queries_is_a_usage_error_not_a_traceback(tmp_path):
+    _hits_file(tmp_path / "h", "ref", "a", [True, True])
+    _hits_file(tmp_path / "h", "short", "a", [True])
+    with pytest.raises(SystemExit):
+        main(["--reference", "ref", "--hits-dir", str(tmp_path / "h")])
