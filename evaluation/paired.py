@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from evaluation.plots import plot_misses
 from evaluation.report import QueryKey, top1_hits
 
 
@@ -165,6 +166,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--reference", required=True, help="the LABEL every other model is compared with")
     parser.add_argument("--json", action="store_true", help="print the results as JSON instead of a table")
+    parser.add_argument(
+        "--plot",
+        type=Path,
+        metavar="PNG",
+        help="with several --hits-dir: draw each model's misses in each folder (training seed) here",
+    )
     args = parser.parse_args(argv)
     hits: dict[str, dict[QueryKey, bool]] = {}
     for item in args.models:
@@ -176,6 +183,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         folders = [hits_folder(f, tag=str(f) if len(args.hits_dir) > 1 else None) for f in args.hits_dir]
     except ValueError as error:
         parser.error(str(error))
+    if args.plot and len(folders) < 2:
+        parser.error("--plot draws misses per training seed: give several --hits-dir")
     if len(folders) == 1:
         hits.update(folders[0])
     elif folders:
@@ -185,6 +194,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         if dropped := set.union(*(set(f) for f in folders)) - labels:
             print(f"left out (not in every --hits-dir): {', '.join(sorted(dropped))}", file=sys.stderr)
         hits = {label: {k: v for f in folders for k, v in f[label].items()} for label in sorted(labels)}
+        if args.plot:
+            misses = {
+                label: {
+                    str(d): sum(not hit for hit in f[label].values())
+                    for d, f in zip(args.hits_dir, folders, strict=True)
+                }
+                for label in sorted(labels)
+            }
+            queries = len(next(iter(folders[0].values())))
+            plot_misses(misses, queries, args.plot)
+            print(f"wrote {args.plot}", file=sys.stderr)
     if not hits:
         parser.error("nothing to compare: give LABEL=REPORT.json... or --hits-dir")
     if args.reference not in hits:

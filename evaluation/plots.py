@@ -95,6 +95,27 @@ def plot_conditions(reports: Reports, path: Path) -> Path:
     return _save(fig, path)
 
 
+def plot_misses(misses: Mapping[str, Mapping[str, int]], queries: int, path: Path) -> Path:
+    """Wrong top-1 answers of each model (a row) in each folder of hits (one marker per training seed),
+    of ``queries`` asked: one seed's luck shows as a marker far from its row's others."""
+    folders: list[str] = []
+    for per_folder in misses.values():
+        folders += [f for f in per_folder if f not in folders]
+    labels = list(misses)
+    fig, ax = _figure(6.5, max(2.5, 0.45 * len(labels) + 1.2))
+    y = np.arange(len(labels))
+    for j, folder in enumerate(folders):
+        values = [misses[label].get(folder, np.nan) for label in labels]
+        ax.plot(values, y, "os^Dv"[j % 5], markersize=6, alpha=0.8, label=folder, linestyle="none")
+    ax.set_yticks(y, labels)
+    ax.invert_yaxis()
+    ax.set(xlabel=f"queries wrong at top-1 (of {queries})", title="Misses per training seed")
+    ax.set_xlim(left=0)
+    ax.grid(alpha=0.3, axis="x")
+    ax.legend(fontsize=7, loc="lower right")
+    return _save(fig, path)
+
+
 def plot_noise(reports: Reports, path: Path) -> Path:
     """AR@1 against the image Gaussian-noise intensity α."""
     fig, ax = _figure()

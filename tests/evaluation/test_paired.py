@@ -122,6 +122,11 @@ def test_hits_dirs_of_two_seeds_pool_as_further_queries(tmp_path, capsys):
         1,
     )
     assert "only-seed1" in out.err
+    plot = tmp_path / "misses.png"
+    args = ["--reference", "ref", "--hits-dir", str(seed0), "--hits-dir", str(seed1), "--plot", str(plot)]
+    assert main(args) == 0 and plot.read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(SystemExit):  # one folder has no seeds to plot
+        main(["--reference", "ref", "--hits-dir", str(seed0), "--plot", str(plot)])
     with pytest.raises(SystemExit):  # an empty folder is an error a person can act on
         main(["--reference", "ref", "--hits-dir", str(tmp_path / "empty")])
 
