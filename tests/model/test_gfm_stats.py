@@ -14,7 +14,7 @@ def test_a_closed_gate_adds_nothing_and_an_open_gfm_adds_f_gfm(tmp_path):
     """Zero-initialised gates: no bias reaches the tokens, so their LayerNorm is as alike as without it.
     The paper's add: the bias is f_GFM itself, the same for 2D and 3D."""
     init_checkpoint(tmp_path / "gate.pt", "prfusion++", {**TINY, "gfm_gate": True})
-    init_checkpoint(tmp_path / "open.pt", "prfusion++", TINY)
+    init_checkpoint(tmp_path / "open.pt", "prfusion++", {**TINY, "gfm_gate": False})
     gated = Embedder.load(tmp_path / "gate.pt")
     stats = gfm_stats(gated, _frames(gated))
     assert set(stats) == {"gfm_in", "gfm_out"}
@@ -36,4 +36,5 @@ def test_command_prints_a_row_per_gfm_and_none_for_a_baseline(tmp_path, capsys):
     args = ["--dataset", str(town), "--checkpoints", str(tmp_path / "full.pt"), str(tmp_path / "late.pt")]
     assert main([*args, "--frames-per-run", "2"]) == 0
     out = capsys.readouterr().out
-    assert "| full | gfm_in | - |" in out and "| full | gfm_out | - |" in out and "| late | none |" in out
+    assert "| full | gfm_in | 0.000 / 0.000 |" in out and "| full | gfm_out | 0.000 / 0.000 |" in out
+    assert "| late | none |" in out
