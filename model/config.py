@@ -1,7 +1,8 @@
 """Model configurations: one default, and each variant as a small JSON override of it.
 
 A variant is a config, not a copy of the network: ``model/configs/<variant>.json`` names the variant
-and lists only the keys that differ from ``DEFAULT_CONFIG`` (the full PRFusion++). ``load_config``
+and lists only the keys that differ from ``DEFAULT_CONFIG`` (the paper's full PRFusion++; the shipped
+``prfusion++`` adds zero-initialised gates and fusion branches to it, docs/MODEL.md § session 8). ``load_config``
 deep-merges it, applies caller overrides and checks the result, so training, serving and the
 benchmark all build the same network from the same dictionary.
 """
