@@ -1,10 +1,10 @@
 """Model configurations: one default, and each variant as a small JSON override of it.
 
 A variant is a config, not a copy of the network: ``model/configs/<variant>.json`` names the variant
-and lists only the keys that differ from ``DEFAULT_CONFIG`` (the paper's full PRFusion++; the shipped
-``prfusion++`` adds zero-initialised gates and fusion branches to it, docs/MODEL.md § session 8). ``load_config``
-deep-merges it, applies caller overrides and checks the result, so training, serving and the
-benchmark all build the same network from the same dictionary.
+and lists only the keys that differ from ``DEFAULT_CONFIG`` (the paper's full PRFusion++, by name
+``prfusion++-paper``; the shipped ``prfusion++`` adds zero-initialised gates and fusion branches to it,
+docs/MODEL.md § session 8). ``load_config`` deep-merges it, applies caller overrides and checks the
+result, so training, serving and the benchmark all build the same network from the same dictionary.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 MAIN_VARIANTS = ("image-gem", "points", "late-fusion", "prfusion", "prfusion++")
 ABLATION_VARIANTS = (
+    "prfusion++-paper",  # DEFAULT_CONFIG itself: the reference the other ablations change one thing of
     "prfusion++-no-gfm",
     "prfusion++-no-ndm",
     "prfusion++-no-lfm",

@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # The ablation table of docs/RESULTS.md: trains each paper ablation of prfusion++ with the shipped five's budget and
 # recipe (10 epochs x 60 steps, today's training defaults) on the SynthTown training towns, then scores every one
-# through the HTTP API on the held-out towns with scripts/results.sh. At that budget the full model's row is the
-# shipped model/checkpoints/prfusion++.pt and the no-LFM row the shipped prfusion.pt (the same network: training
-# here is deterministic and the variant name enters only labels, docs/MODEL.md), copied in unless CKPT_DIR has them.
+# through the HTTP API on the held-out towns with scripts/results.sh. The full model's row is prfusion++-paper
+# (DEFAULT_CONFIG, the paper's network each ablation changes one thing of; shipped as prfusion++ until session 8,
+# when prfusion++ got gated, zero-initialised fusion branches). At the shipped budget the no-LFM row is the shipped
+# prfusion.pt (the same network: training here is deterministic and the variant name enters only labels,
+# docs/MODEL.md), copied in unless CKPT_DIR has it.
 # A training whose sidecar has fewer than EPOCHS epochs (an interrupted run) is resumed, a finished one skipped.
 #   usage: scripts/ablations.sh [OUT_DIR=var/results] ; env CKPT_DIR (var/ablations10), EPOCHS (10), STEPS (60),
 #          JOBS (2 trainings side by side, one torch thread each), RECIPE (extra `prfusion train` flags),
@@ -23,7 +25,7 @@ mkdir -p "$CKPT_DIR" var/log
 SHIPPED_BUDGET=$($PY -c 'import json; s = json.load(open("model/checkpoints/prfusion++.json"))["settings"]
 print(s["epochs"], s["steps_per_epoch"], sep="/")')
 if [ "$EPOCHS/$STEPS" = "$SHIPPED_BUDGET" ] && [ -z "$RECIPE" ]; then
-  for pair in prfusion++:prfusion++ prfusion++-no-lfm:prfusion; do
+  for pair in prfusion++-no-lfm:prfusion; do
     row=${pair%%:*} shipped=${pair#*:}
     [ -f "$CKPT_DIR/$row.pt" ] && continue
     cp "model/checkpoints/$shipped.pt" "$CKPT_DIR/$row.pt"
@@ -44,6 +46,6 @@ train_one() {
 }
 export -f train_one
 export CKPT_DIR EPOCHS STEPS RECIPE PY
-VARIANTS="prfusion++ $ABLATIONS"
+VARIANTS="prfusion++-paper $ABLATIONS"
 printf '%s\n' $VARIANTS | xargs -P "$JOBS" -I{} bash -c 'train_one "$1"' _ {}
-VARIANTS="$VARIANTS" CHECKPOINTS="$CKPT_DIR" TAG=ablation10- scripts/results.sh "$OUT"
+VARIANTS="$VARIANTS" CHECKPOINTS="$CKPT_DIR" TAG=ablation10- REFERENCE=prfusion++-paper scripts/results.sh "$OUT"
