@@ -54,6 +54,12 @@ class GlobalFusion(nn.Module):
             return torch.rand(b, device=device)
         return torch.full((b,), 0.5, device=device)
 
+    def broadcast_bias(self, f_gfm: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """What reaches the 2D and the 3D tokens of f_GFM: itself, or times its gate (config "gfm_gate")."""
+        bias_2d = f_gfm if self.gate_2d is None else self.gate_2d * f_gfm
+        bias_3d = f_gfm if self.gate_3d is None else self.gate_3d * f_gfm
+        return bias_2d, bias_3d
+
     def forward(self, f2d: torch.Tensor, f3d: torch.Tensor, mask3d: torch.Tensor):
         b, hw, _ = f2d.shape
         n_valid = mask3d.sum(dim=1)
@@ -74,8 +80,7 @@ class GlobalFusion(nn.Module):
             tokens = nn.functional.normalize(tokens, dim=-1)
         fused = tokens + self.attention(self.norm(tokens))
         f_gfm = self.gem(fused)
-        bias_2d = f_gfm if self.gate_2d is None else self.gate_2d * f_gfm
-        bias_3d = f_gfm if self.gate_3d is None else self.gate_3d * f_gfm
+        bias_2d, bias_3d = self.broadcast_bias(f_gfm)
         if self.merge == "add":
             f2d = self.mlp_2d(f2d + bias_2d[:, None, :])
             f3d = self.mlp_3d(f3d + bias_3d[:, None, :])

@@ -40,16 +40,13 @@ def _gate(gfm: GlobalFusion, which: str) -> float | None:
 def gfm_stats(embedder: Embedder, frames: list) -> dict[str, dict]:
     """Per GFM ("gfm_in", "gfm_out"): the STATS averaged over ``frames`` (prepared) and its two gates."""
     model = embedder.model
-    modules = {name: getattr(model, name, None) for name in ("gfm_in", "gfm_out")}
-    modules = {name: m for name, m in modules.items() if m is not None}
+    modules = {name: m for name in ("gfm_in", "gfm_out") if (m := getattr(model, name, None)) is not None}
     records: dict[str, list[list[float]]] = {name: [] for name in modules}
 
     def recorder(name: str):
         def hook(module: GlobalFusion, inputs, output) -> None:
             f2d, f3d, mask = inputs
-            f_gfm = output[2]
-            bias_2d = f_gfm if module.gate_2d is None else module.gate_2d * f_gfm
-            bias_3d = f_gfm if module.gate_3d is None else module.gate_3d * f_gfm
+            bias_2d, bias_3d = module.broadcast_bias(output[2])
             norm = module.mlp_2d.norm
             records[name].append(
                 [
