@@ -7,6 +7,7 @@ holds what ``--resume`` needs. Files are written atomically so a crash never lea
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 from pathlib import Path
@@ -14,7 +15,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from model.config import load_config, validate_config, with_legacy_defaults
+from model.config import ModelConfig, TrainingConfig, load_config
 
 FORMAT = "prfusion-checkpoint/1"
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
@@ -30,15 +31,15 @@ def file_sha256(path: str | Path) -> str:
 
 
 def save_checkpoint(
-    path: str | Path, model: nn.Module, config: dict, meta: dict, extra: dict | None = None
+    path: str | Path, model: nn.Module, config: ModelConfig, meta: dict, extra: dict | None = None
 ) -> str:
     """Write ``model``'s weights with its config and provenance; returns the file's sha256."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": FORMAT,
-        "variant": config["variant"],
-        "config": config,
+        "variant": config.variant,
+        "config": config.to_dict(),
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "meta": meta,
     }
@@ -51,7 +52,8 @@ def save_checkpoint(
 
 
 def read_checkpoint(path: str | Path) -> dict:
-    """The checkpoint dict, checked; FileNotFoundError / ValueError say what is wrong with the file."""
+    """The checkpoint dict, its "config" a checked ``ModelConfig``; FileNotFoundError / ValueError say
+    what is wrong with the file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(
@@ -64,12 +66,24 @@ def read_checkpoint(path: str | Path) -> dict:
         raise ValueError(f"{path} is not a readable PRFusion checkpoint: {exc}") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path} is not a PRFusion checkpoint (expected format {FORMAT!r})")
-    payload["config"] = with_legacy_defaults(payload["config"])
-    validate_config(payload["config"])
+    try:
+        payload["config"] = stored_config(payload)
+    except ValueError as exc:
+        raise ValueError(f"{path}: its stored config is not valid: {exc}") from exc
     return payload
 
 
-def build_model(config: dict) -> nn.Module:
+def stored_config(payload: dict) -> ModelConfig:
+    """A checkpoint's config; one saved before configs carried "training" gets its meta["settings"]."""
+    stored = dict(payload["config"])
+    settings = (payload.get("meta") or {}).get("settings")
+    if "training" not in stored and isinstance(settings, dict):
+        known = {f.name for f in dataclasses.fields(TrainingConfig)}
+        stored["training"] = {k: v for k, v in settings.items() if k in known}
+    return ModelConfig.from_stored(stored)
+
+
+def build_model(config: ModelConfig) -> nn.Module:
     from model.network import PlaceNet  # local: keeps `import model.checkpoint` light
 
     return PlaceNet(config)

@@ -1,100 +1,320 @@
-"""Model configurations: one default, and each variant as a small JSON override of it.
+"""Model configurations: typed, frozen dataclasses, one default and each variant a JSON override of it.
 
 A variant is a config, not a copy of the network: ``model/configs/<variant>.json`` names the variant
-and lists only the keys that differ from ``DEFAULT_CONFIG`` (the paper's full PRFusion++, by name
-``prfusion++-paper``; the shipped ``prfusion++`` adds zero-initialised gates and fusion branches to it,
-docs/MODEL.md § session 8). ``load_config`` deep-merges it, applies caller overrides and checks the
-result, so training, serving and the benchmark all build the same network from the same dictionary.
+and lists only the keys that differ from ``ModelConfig()`` (the paper's full PRFusion++, by name
+``prfusion++-paper``; the shipped ``prfusion++`` adds zero-initialised gates and fusion branches to it).
+The variants are the JSON files in that folder, found at import. ``load_config`` reads one, applies
+caller overrides and builds a ``ModelConfig``, whose construction checks every field (unknown keys,
+wrong types, values outside their choices, inconsistent sizes), so training, serving and the benchmark
+all build the same network from the same checked object. Checkpoints store ``to_dict()``, a plain dict.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
+import types
+import typing
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
+
+from model.preprocess import PreprocessConfig
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
-MAIN_VARIANTS = ("image-gem", "points", "late-fusion", "prfusion", "prfusion++")
-ABLATION_VARIANTS = (
-    "prfusion++-paper",  # DEFAULT_CONFIG itself: the reference the other ablations change one thing of
-    "prfusion++-no-gfm",
-    "prfusion++-no-ndm",
-    "prfusion++-no-lfm",
-    "prfusion++-vanilla-attn",
-    "prfusion++-metric-no-ode",
-    "prfusion++-no-activation",
-    "prfusion++-gfm-add",
-)
-VARIANTS = MAIN_VARIANTS + ABLATION_VARIANTS
+Head = Literal["fusion", "late", "image", "points"]
+# Fixed-step torchdiffeq solvers only: adaptive ones have unbounded inference cost.
+FIXED_STEP_SOLVERS = ("euler", "midpoint", "rk4", "explicit_adams", "implicit_adams")
+Solver = Literal["euler", "midpoint", "rk4", "explicit_adams", "implicit_adams"]
 
-DEFAULT_CONFIG: dict[str, Any] = {
-    "variant": "prfusion++",
+
+def _check_value(value: Any, hint: Any, where: str) -> Any:
+    """``value`` converted to ``hint`` (JSON lists -> tuples, dicts -> dataclasses, ints -> floats);
+    ValueError naming ``where`` when it does not fit."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _check_value(value, inner, where)
+    if origin is Literal:
+        if value not in args:
+            raise ValueError(f"{where} must be one of {args}, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(hint):
+        if isinstance(value, hint):
+            if not isinstance(value, _Section):  # a dataclass of another module (PreprocessConfig)
+                _check_fields(value, f"{where}.")
+            return value
+        if not isinstance(value, dict):
+            raise ValueError(f"{where} must be a mapping of {hint.__name__} fields, got {value!r}")
+        return _from_mapping(hint, value, where)
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"{where} must be a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_check_value(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ValueError(f"{where} must have {len(args)} entries, got {value!r}")
+        pairs = enumerate(zip(value, args, strict=True))
+        return tuple(_check_value(v, a, f"{where}[{i}]") for i, (v, a) in pairs)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ValueError(f"{where} must be a mapping, got {value!r}")
+        key_hint, value_hint = args
+        return {
+            _check_value(k, key_hint, f"{where} key"): _check_value(v, value_hint, f"{where}[{k!r}]")
+            for k, v in value.items()
+        }
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"{where} must be a number, got {value!r}")
+        return float(value)
+    if hint is int and (isinstance(value, bool) or not isinstance(value, int)):
+        raise ValueError(f"{where} must be an integer, got {value!r}")
+    if hint in (bool, str) and not isinstance(value, hint):
+        raise ValueError(f"{where} must be a {hint.__name__}, got {value!r}")
+    return value
+
+
+def _from_mapping(cls: type, data: dict, where: str = "config") -> Any:
+    """``cls`` built from a (partial) mapping: keys it lacks take their defaults, unknown keys fail."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"unknown config keys {sorted(unknown)} in {where}; known: {sorted(names)}")
+    hints = typing.get_type_hints(cls)
+    prefix = "" if where == "config" else f"{where}."
+    return cls(**{k: _check_value(v, hints[k], f"{prefix}{k}") for k, v in data.items()})
+
+
+def _check_fields(obj: Any, where: str) -> None:
+    """Each field of a dataclass instance matches its annotation (for instances built without from_dict)."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        checked = _check_value(value, hints[f.name], f"{where}{f.name}")
+        if checked != value or type(checked) is not type(value):
+            object.__setattr__(obj, f.name, checked)  # a list given for a tuple field, an int for a float
+
+
+def _plain(value: Any) -> Any:
+    """JSON-ready form: dataclasses -> dicts, tuples -> lists."""
+    if dataclasses.is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
+
+
+class _Section:
+    """Shared from_dict / to_dict and the field check of every config dataclass."""
+
+    def __post_init__(self) -> None:
+        _check_fields(self, f"{type(self).__name__}.")
+
+    @classmethod
+    def from_dict(cls, data: dict):
+        return _from_mapping(cls, data, "config" if cls is ModelConfig else cls.__name__)
+
+    def to_dict(self) -> dict:
+        return _plain(self)
+
+
+@dataclass(frozen=True)
+class ImageBackboneConfig(_Section):
+    widths: tuple[int, ...] = (32, 64, 128)
+    out_norm: bool = False
+
+
+@dataclass(frozen=True)
+class PointBackboneConfig(_Section):
+    point_width: int = 48
+    voxel_width: int = 96
+    knn: int = 8
+    message_layers: int = 2
+
+
+@dataclass(frozen=True)
+class AttentionConfig(_Section):
+    """The metric attention of GFM and LFM."""
+
+    heads: int = 4
+    # "ode": G_i from dg/dt = act(g W_g), g(0) = F_i; "direct": G_i = F_i W_g; "ones": vanilla attention.
+    metric: Literal["ode", "direct", "ones"] = "ode"
+    activation: Literal["relu", "identity"] = "relu"
+    solver: str = "rk4"
+    steps: int = 1
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_solver("attention", self.solver)
+
+
+@dataclass(frozen=True)
+class DiffusionConfig(_Section):
+    """The NDM: top-k neighbour graph, ODE solver and steps over [0, 1]."""
+
+    k: int = 25
+    solver: str = "rk4"
+    steps: int = 1
+    key_dim: int = 32
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_solver("diffusion", self.solver)
+
+
+def _check_solver(where: str, solver: str) -> None:
+    if solver not in FIXED_STEP_SOLVERS:
+        raise ValueError(
+            f"{where}.solver {solver!r} is not a fixed-step torchdiffeq solver ({FIXED_STEP_SOLVERS}); "
+            "adaptive solvers have unbounded inference cost"
+        )
+
+
+@dataclass(frozen=True)
+class TrainingConfig(_Section):
+    """The training recipe (`prfusion train`); a config's "training" section overrides these, flags of
+    the same name override both. Why each value: docs/MODEL.md § Training."""
+
+    train_seeds: tuple[int, ...] = (1001, 1002, 1003, 1004, 1005, 1006)
+    # A 120-frame (300 m) validation route, so a random guess scores far below a working model at 25 m.
+    val_seed: int = 2002
+    eval_seeds: tuple[int, ...] = (3001, 3002)  # reserved for evaluation: recorded, never loaded
+    frames: int = 80
+    val_frames: int = 120
+    epochs: int = 5
+    steps_per_epoch: int = 60
+    pairs: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    margin: float = 0.2
+    positive_m: float = 10.0
+    negative_m: float = 50.0
+    calib_dropout: float = 0.1
+    # Weight of an extra batch-hard triplet loss on each modality block (2D, 3D GeM) of a multi-block
+    # descriptor, L2-normalised on its own (MinkLoc++'s per-modality losses). With the fused loss only (0)
+    # the image block of the fused models died (GeM inputs all negative).
+    block_loss_weight: float = 0.5
+    # Curriculum: for the first N epochs anchors and positives come from daylight runs only (sun, overcast,
+    # clouds). With night / rain / snow pairs from the start (0) the image-only model collapsed.
+    daylight_epochs: int = 3
+    # Learning rate of the fusion modules (GFM, LFM, NDM) as a fraction of "lr". The authors train them at
+    # 1e-4 against 1e-3 for the point backbone (their tools/options.py: fusion_lr, cloud_lr); 1 = one rate.
+    fusion_lr_scale: float = 1.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        overlap = set(self.train_seeds) & ({self.val_seed} | set(self.eval_seeds))
+        if overlap:
+            raise ValueError(f"training seeds {sorted(overlap)} are also validation/evaluation towns")
+
+
+@dataclass(frozen=True)
+class ModelConfig(_Section):
+    """One variant's network (and its training recipe). Defaults: the paper's PRFusion++."""
+
+    variant: str = "prfusion++-paper"
     # Which branches exist and how the descriptor is assembled.
     #   "fusion": full cascade GFM -> (LFM) -> NDM -> GFM; "late": concat of pooled descriptors;
     #   "image" / "points": one modality with GeM.
-    "head": "fusion",
-    "gfm": True,
-    "lfm": True,
-    "ndm": True,
-    "normalize_descriptor": True,
-    "channels": 128,
-    "preprocess": {
-        "image_width": 160,
-        "image_height": 120,
-        "image_mean": [0.45, 0.45, 0.45],
-        "image_std": [0.25, 0.25, 0.25],
-        "feature_stride": 8,
-        "max_range_m": 60.0,
-        "voxel_size_m": 1.0,
-        "token_voxel_size_m": 4.0,
-        "max_points": 16384,
-        "max_tokens_3d": 384,
-    },
-    "image_backbone": {"widths": [32, 64, 128], "out_norm": False},
-    "point_backbone": {"point_width": 48, "voxel_width": 96, "knn": 8, "message_layers": 2},
-    "attention": {
-        "heads": 4,
-        # "ode": G_i from dg/dt = act(g W_g), g(0) = F_i; "direct": G_i = F_i W_g; "ones": vanilla attention.
-        "metric": "ode",
-        "activation": "relu",
-        "solver": "rk4",
-        "steps": 1,
-    },
-    "gfm_tokens_2d": 16,
-    "gfm_tokens_3d": 16,
+    head: Head = "fusion"
+    gfm: bool = True
+    lfm: bool = True
+    ndm: bool = True
+    normalize_descriptor: bool = True
+    channels: int = 128
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    image_backbone: ImageBackboneConfig = field(default_factory=ImageBackboneConfig)
+    point_backbone: PointBackboneConfig = field(default_factory=PointBackboneConfig)
+    attention: AttentionConfig = field(default_factory=AttentionConfig)
+    gfm_tokens_2d: int = 16
+    gfm_tokens_3d: int = 16
     # False: f_GFM is broadcast-added as in the paper. True: added through learnable scalar gates
-    # initialised at 0, so training starts from the per-modality features (an experiment, not a variant).
-    "gfm_gate": False,
+    # initialised at 0, so training starts from the per-modality features.
+    gfm_gate: bool = False
     # How F ⊕ f_GFM enters the per-modality MLP (paper eq. mlp2d/mlp3d). "context": F' = F + MLP_delta(F +
     # f_GFM), the global context reaches the tokens only through the MLP branch. "add": F' = MLP(F + f_GFM)
     # with the residual MLP, so f_GFM also rides the skip path and is added raw to every token and hence to
-    # the GeM pools; at equal budget it cost 14 AR@1 points here (docs/MODEL.md), so "context" is the
-    # default and "add" the ablation `prfusion++-gfm-add`. Checkpoints without the key were trained "add".
-    "gfm_merge": "context",
+    # the GeM pools; it trained worse (docs/experiments/), so "context" is the default and "add" the
+    # ablation `prfusion++-gfm-add`. Checkpoints without the key were trained "add" (LEGACY_DEFAULTS).
+    gfm_merge: Literal["add", "context"] = "context"
     # True: the GFM's sampled and pooled tokens are L2-normalised before its attention (the authors'
     # use_l2norm_before_fusion), so f_GFM summarises unit-length tokens. False (the shipped models): raw
-    # tokens, and the trained f_GFM outweighs the image tokens it is added to (|f_GFM| 8 against 5.6).
-    "gfm_unit_tokens": False,
+    # tokens, and the trained f_GFM can outweigh the image tokens it is added to (`model.gfm_stats`).
+    gfm_unit_tokens: bool = False
     # True: the descriptor is f_GFM || GeM(F2D) || GeM(F3D) as in the paper; False drops f_GFM (experiment).
-    "descriptor_gfm": True,
+    descriptor_gfm: bool = True
     # True: the last layer of every fusion residual branch (GFM / LFM attention outputs and MLPs, NDM's W_X)
     # starts at zero, so an untrained fusion network equals late fusion plus f_GFM and the fusion modules
     # learn only what they add to the per-modality features.
-    "fusion_zero_init": False,
+    fusion_zero_init: bool = False
     # True: each pooled block (2D / 3D GeM) goes through its own linear layer before concatenation.
-    "descriptor_fc": False,
-    # None: the descriptor is the concatenated blocks as pooled, so training sets each block's share (and
-    # switched the image block of every fused model off). {"f_gfm": w, "2d": w, "3d": w}: each block is
-    # L2-normalised and scaled by its weight before concatenation, so squared descriptor distances are the
-    # weighted sum of the blocks' own (unit) distances; a block missing from the dict gets weight 0.
-    "block_weights": None,
-    "lfm_window": [1, 1],
-    "diffusion": {"k": 25, "solver": "rk4", "steps": 1, "key_dim": 32},
-}
+    descriptor_fc: bool = False
+    # None: the descriptor is the concatenated blocks as pooled, so training sets each block's share.
+    # {"f_gfm": w, "2d": w, "3d": w}: each block is L2-normalised and scaled by its weight before
+    # concatenation, so squared descriptor distances are the weighted sum of the blocks' own (unit)
+    # distances; a block missing from the dict gets weight 0.
+    block_weights: dict[str, float] | None = None
+    lfm_window: tuple[int, int] = (1, 1)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
 
-# Keys added after checkpoints were shipped, with the behaviour those checkpoints were trained with.
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.block_weights is not None:
+            names = self.descriptor_blocks
+            weights = self.block_weights
+            if set(weights) - set(names) or any(w < 0 for w in weights.values()):
+                raise ValueError(f"block_weights {weights} must map some of {names} to weights >= 0")
+            if not any(weights.get(n, 0) > 0 for n in names):
+                raise ValueError(f"block_weights {weights} give every block weight 0")
+        if self.channels % self.attention.heads:
+            raise ValueError(f"channels {self.channels} must be divisible by heads {self.attention.heads}")
+        if self.preprocess.token_voxel_size_m < self.preprocess.voxel_size_m:
+            raise ValueError("preprocess.token_voxel_size_m must be >= voxel_size_m")
+        if self.image_backbone.widths[-1] != self.channels:
+            raise ValueError("image_backbone.widths[-1] must equal channels")
+
+    @classmethod
+    def from_stored(cls, data: dict) -> ModelConfig:
+        """The config a checkpoint stored, completed with the keys it predates (``LEGACY_DEFAULTS``)."""
+        return cls.from_dict({**LEGACY_DEFAULTS, **data})
+
+    def merged(self, overrides: dict) -> ModelConfig:
+        """A new config: this one with ``overrides`` (nested, partial) merged in."""
+        return ModelConfig.from_dict(deep_merge(self.to_dict(), overrides))
+
+    @property
+    def descriptor_blocks(self) -> tuple[str, ...]:
+        """The c-wide blocks of the descriptor, in the order ``PlaceNet.forward`` concatenates them."""
+        if self.head in ("image", "points"):
+            return ("2d",) if self.head == "image" else ("3d",)
+        gfm = self.head == "fusion" and self.gfm and self.descriptor_gfm
+        return ("f_gfm", "2d", "3d") if gfm else ("2d", "3d")
+
+    @property
+    def uses_images(self) -> bool:
+        return self.head in ("fusion", "late", "image")
+
+    @property
+    def uses_points(self) -> bool:
+        return self.head in ("fusion", "late", "points")
+
+    @property
+    def uses_calibration(self) -> bool:
+        return self.head == "fusion" and self.lfm
+
+
+# Keys added after checkpoints were shipped, with the behaviour those checkpoints were trained with. A
+# stored config lacking "training" gets the defaults: the recipe a checkpoint was trained with is its
+# meta["settings"] (model/checkpoint.py fills it from there).
 LEGACY_DEFAULTS: dict[str, Any] = {
     "gfm_gate": False,
     "gfm_merge": "add",
@@ -104,12 +324,6 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "block_weights": None,
     "gfm_unit_tokens": False,
 }
-
-_HEADS = ("fusion", "late", "image", "points")
-_METRICS = ("ode", "direct", "ones")
-_ACTIVATIONS = ("relu", "identity")
-_GFM_MERGES = ("add", "context")
-_FIXED_STEP_SOLVERS = ("euler", "midpoint", "rk4", "explicit_adams", "implicit_adams")
 
 
 def deep_merge(base: dict, override: dict) -> dict:
@@ -123,11 +337,19 @@ def deep_merge(base: dict, override: dict) -> dict:
     return merged
 
 
+def discover_variants(config_dir: Path = CONFIG_DIR) -> tuple[str, ...]:
+    """The variant names: one per ``<variant>.json`` in ``config_dir``, sorted."""
+    return tuple(sorted(p.stem for p in config_dir.glob("*.json")))
+
+
+VARIANTS = discover_variants()
+
+
 def variant_config_path(variant: str) -> Path:
     return CONFIG_DIR / f"{variant}.json"
 
 
-def load_config(name_or_path: str | Path, overrides: dict | None = None) -> dict:
+def load_config(name_or_path: str | Path, overrides: dict | None = None) -> ModelConfig:
     """The full config of a variant name (``prfusion++``) or a JSON file path, with ``overrides``."""
     path = Path(name_or_path)
     if path.suffix != ".json":
@@ -138,70 +360,4 @@ def load_config(name_or_path: str | Path, overrides: dict | None = None) -> dict
         raise FileNotFoundError(f"model config {path} does not exist")
     raw = json.loads(path.read_text())
     raw.pop("comment", None)
-    config = deep_merge(DEFAULT_CONFIG, raw)
-    if overrides:
-        config = deep_merge(config, overrides)
-    validate_config(config)
-    return config
-
-
-def with_legacy_defaults(config: dict) -> dict:
-    """A stored config completed with the keys it predates (``LEGACY_DEFAULTS``), so code can index it."""
-    return {**LEGACY_DEFAULTS, **config}
-
-
-def validate_config(config: dict) -> None:
-    """Raise ValueError naming the bad key, so a typo in a config fails at load, not mid-training."""
-    unknown = set(config) - set(DEFAULT_CONFIG) - {"training"}
-    if unknown:
-        raise ValueError(f"unknown config keys {sorted(unknown)}")
-    if config["head"] not in _HEADS:
-        raise ValueError(f"head must be one of {_HEADS}, got {config['head']!r}")
-    att = config["attention"]
-    if att["metric"] not in _METRICS:
-        raise ValueError(f"attention.metric must be one of {_METRICS}, got {att['metric']!r}")
-    if att["activation"] not in _ACTIVATIONS:
-        raise ValueError(f"attention.activation must be one of {_ACTIVATIONS}, got {att['activation']!r}")
-    for where, solver in (("attention", att["solver"]), ("diffusion", config["diffusion"]["solver"])):
-        if solver not in _FIXED_STEP_SOLVERS:
-            raise ValueError(
-                f"{where}.solver {solver!r} is not a fixed-step torchdiffeq solver ({_FIXED_STEP_SOLVERS}); "
-                "adaptive solvers have unbounded inference cost"
-            )
-    if config["gfm_merge"] not in _GFM_MERGES:
-        raise ValueError(f"gfm_merge must be one of {_GFM_MERGES}, got {config['gfm_merge']!r}")
-    weights = config["block_weights"]
-    if weights is not None:
-        names = descriptor_blocks(config)
-        if set(weights) - set(names) or any(w < 0 for w in weights.values()):
-            raise ValueError(f"block_weights {weights} must map some of {names} to weights >= 0")
-        if not any(weights.get(n, 0) > 0 for n in names):
-            raise ValueError(f"block_weights {weights} give every block weight 0")
-    if config["channels"] % att["heads"]:
-        raise ValueError(f"channels {config['channels']} must be divisible by heads {att['heads']}")
-    pre = config["preprocess"]
-    if pre["token_voxel_size_m"] < pre["voxel_size_m"]:
-        raise ValueError("preprocess.token_voxel_size_m must be >= voxel_size_m")
-    if config["image_backbone"]["widths"][-1] != config["channels"]:
-        raise ValueError("image_backbone.widths[-1] must equal channels")
-
-
-def descriptor_blocks(config: dict) -> tuple[str, ...]:
-    """The c-wide blocks of the descriptor, in the order ``PlaceNet.forward`` concatenates them."""
-    head = config["head"]
-    if head in ("image", "points"):
-        return ("2d",) if head == "image" else ("3d",)
-    gfm = head == "fusion" and config["gfm"] and config["descriptor_gfm"]
-    return ("f_gfm", "2d", "3d") if gfm else ("2d", "3d")
-
-
-def uses_images(config: dict) -> bool:
-    return config["head"] in ("fusion", "late", "image")
-
-
-def uses_points(config: dict) -> bool:
-    return config["head"] in ("fusion", "late", "points")
-
-
-def uses_calibration(config: dict) -> bool:
-    return config["head"] == "fusion" and bool(config["lfm"])
+    return ModelConfig.from_dict(deep_merge(raw, overrides or {}))

@@ -14,7 +14,7 @@ import torch
 
 from model.batch import collate
 from model.checkpoint import DEFAULT_CHECKPOINT, build_model, file_sha256, read_checkpoint
-from model.config import uses_calibration, uses_images, uses_points
+from model.config import ModelConfig
 from model.geometry import Calibration
 from model.preprocess import FramePoints, PreparedFrame, PreprocessConfig, prepare_frame
 
@@ -28,7 +28,7 @@ class Embedder:
     def __init__(
         self,
         model: torch.nn.Module,
-        config: dict,
+        config: ModelConfig,
         checkpoint_sha256: str,
         device: str = "cpu",
         meta: dict | None = None,
@@ -39,17 +39,16 @@ class Embedder:
         self.device = device
         self.meta = meta or {}
         self.checkpoint_path = checkpoint_path
-        self.variant: str = config["variant"]
+        self.variant: str = config.variant
         self.descriptor_dim: int = int(model.descriptor_dim)
         self.checkpoint_sha256: str = checkpoint_sha256
-        self.uses_calibration: bool = uses_calibration(config)
+        self.uses_calibration: bool = config.uses_calibration
         # Forward passes of at most 8 frames: per-frame network cost is near its lowest from 2 to 8 on the
-        # 2-core CPU and rises beyond (prfusion++, 2 threads, ms/frame: 14.1 at 1, 12.0 at 4, 12.6 at 8,
-        # 13.5 at 16; docs/MODEL.md § Speed).
+        # 2-core CPU and rises beyond (docs/experiments/, `prfusion bench model`).
         self.max_batch: int = 8
-        self.preprocess_config = PreprocessConfig.from_dict(config["preprocess"])
-        self._uses_images = uses_images(config)
-        self._uses_points = uses_points(config)
+        self.preprocess_config: PreprocessConfig = config.preprocess
+        self._uses_images = config.uses_images
+        self._uses_points = config.uses_points
 
     @classmethod
     def load(cls, checkpoint: str | Path | None = None, device: str = "cpu") -> Embedder:

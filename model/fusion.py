@@ -6,6 +6,7 @@ import torch
 from torch import nn
 from torchdiffeq import odeint
 
+from model.config import AttentionConfig
 from model.layers import MLP, GeM, build_attention, gather_rows, masked_mean
 
 
@@ -28,7 +29,8 @@ class GlobalFusion(nn.Module):
     def __init__(
         self,
         channels: int,
-        attention_cfg: dict,
+        attention: AttentionConfig,
+        *,
         tokens_2d: int,
         tokens_3d: int,
         gate: bool = False,
@@ -44,7 +46,7 @@ class GlobalFusion(nn.Module):
         self.tokens_2d = tokens_2d
         self.tokens_3d = tokens_3d
         self.norm = nn.LayerNorm(channels)
-        self.attention = build_attention(channels, attention_cfg)
+        self.attention = build_attention(channels, attention)
         self.gem = GeM()
         self.mlp_2d = MLP(channels)
         self.mlp_3d = MLP(channels)
@@ -97,7 +99,9 @@ class LocalFusion(nn.Module):
     Frames without a rig (``has_calib`` False) pass through unchanged: PRFusion++'s fallback.
     """
 
-    def __init__(self, channels: int, attention_cfg: dict, grid: tuple[int, int], window: tuple[int, int]):
+    def __init__(
+        self, channels: int, attention: AttentionConfig, grid: tuple[int, int], window: tuple[int, int]
+    ):
         super().__init__()
         rows, cols = grid
         dh, dw = window
@@ -117,7 +121,7 @@ class LocalFusion(nn.Module):
         self.register_buffer("pixel_valid", pixel_valid, persistent=False)
         self.norm_2d = nn.LayerNorm(channels)
         self.norm_3d = nn.LayerNorm(channels)
-        self.attention = build_attention(channels, attention_cfg)
+        self.attention = build_attention(channels, attention)
         self.mlp_2d = MLP(channels)
         self.mlp_3d = MLP(channels)
 

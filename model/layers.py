@@ -9,10 +9,14 @@ well-conditioned from a random initialisation.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 from torchdiffeq import odeint
+
+if TYPE_CHECKING:
+    from model.config import AttentionConfig
 
 
 def gem(x: torch.Tensor, p: torch.Tensor | float, mask: torch.Tensor | None = None, eps: float = 1e-6):
@@ -153,6 +157,6 @@ class MetricAttention(nn.Module):
         return self.out(self.attend(self.project(x), mask))
 
 
-def build_attention(channels: int, cfg: dict) -> MetricAttention:
-    metric = ManifoldMetric(channels, cfg["metric"], cfg["activation"], cfg["solver"], cfg["steps"])
-    return MetricAttention(channels, cfg["heads"], metric)
+def build_attention(channels: int, cfg: AttentionConfig) -> MetricAttention:
+    metric = ManifoldMetric(channels, cfg.metric, cfg.activation, cfg.solver, cfg.steps)
+    return MetricAttention(channels, cfg.heads, metric)

@@ -13,53 +13,66 @@ from torch import nn
 
 from model.backbones import ImageBackbone, PointBackbone
 from model.batch import Batch
-from model.config import descriptor_blocks, uses_images, uses_points
+from model.config import ModelConfig
 from model.fusion import GlobalFusion, LocalFusion, NeuralDiffusion
 from model.layers import GeM
 from model.preprocess import PreprocessConfig
 
 
-def block_columns(config: dict) -> dict[str, slice]:
+def block_columns(config: ModelConfig) -> dict[str, slice]:
     """Column range of each named descriptor block."""
-    c = config["channels"]
-    return {name: slice(i * c, (i + 1) * c) for i, name in enumerate(descriptor_blocks(config))}
+    c = config.channels
+    return {name: slice(i * c, (i + 1) * c) for i, name in enumerate(config.descriptor_blocks)}
 
 
-def descriptor_dim(config: dict) -> int:
-    return config["channels"] * len(descriptor_blocks(config))
+def descriptor_dim(config: ModelConfig) -> int:
+    return config.channels * len(config.descriptor_blocks)
 
 
 class PlaceNet(nn.Module):
-    def __init__(self, config: dict):
+    def __init__(self, config: ModelConfig):
         super().__init__()
         self.config = config
-        c = config["channels"]
-        self.head = config["head"]
-        self.preprocess_config = PreprocessConfig.from_dict(config["preprocess"])
+        c = config.channels
+        self.head = config.head
+        self.preprocess_config: PreprocessConfig = config.preprocess
         self.descriptor_dim = descriptor_dim(config)
-        if uses_images(config):
-            self.image_backbone = ImageBackbone(**config["image_backbone"])
+        if config.uses_images:
+            backbone = config.image_backbone
+            self.image_backbone = ImageBackbone(list(backbone.widths), backbone.out_norm)
             self.gem_2d = GeM()
-            self.fc_2d = nn.Linear(c, c) if config["descriptor_fc"] else nn.Identity()
-        if uses_points(config):
-            self.point_backbone = PointBackbone(c, **config["point_backbone"])
+            self.fc_2d = nn.Linear(c, c) if config.descriptor_fc else nn.Identity()
+        if config.uses_points:
+            pb = config.point_backbone
+            self.point_backbone = PointBackbone(
+                c,
+                point_width=pb.point_width,
+                voxel_width=pb.voxel_width,
+                knn=pb.knn,
+                message_layers=pb.message_layers,
+            )
             self.gem_3d = GeM()
-            self.fc_3d = nn.Linear(c, c) if config["descriptor_fc"] else nn.Identity()
+            self.fc_3d = nn.Linear(c, c) if config.descriptor_fc else nn.Identity()
         self.gfm_in = self.gfm_out = self.lfm = self.ndm = None
         if self.head == "fusion":
-            att = config["attention"]
-            if config["gfm"]:
-                gate, merge, unit = config["gfm_gate"], config["gfm_merge"], config["gfm_unit_tokens"]
-                gfm_args = (c, att, config["gfm_tokens_2d"], config["gfm_tokens_3d"], gate, merge, unit)
-                self.gfm_in = GlobalFusion(*gfm_args)
-                self.gfm_out = GlobalFusion(*gfm_args)
-            if config["lfm"]:
+            att = config.attention
+            if config.gfm:
+                gfm = dict(
+                    tokens_2d=config.gfm_tokens_2d,
+                    tokens_3d=config.gfm_tokens_3d,
+                    gate=config.gfm_gate,
+                    merge=config.gfm_merge,
+                    unit_tokens=config.gfm_unit_tokens,
+                )
+                self.gfm_in = GlobalFusion(c, att, **gfm)
+                self.gfm_out = GlobalFusion(c, att, **gfm)
+            if config.lfm:
                 grid = self.preprocess_config.feature_grid
-                self.lfm = LocalFusion(c, att, grid, tuple(config["lfm_window"]))
-            if config["ndm"]:
-                nd = config["diffusion"]
-                self.ndm = NeuralDiffusion(c, nd["k"], nd["key_dim"], nd["solver"], nd["steps"])
-            if config["fusion_zero_init"]:
+                self.lfm = LocalFusion(c, att, grid, config.lfm_window)
+            if config.ndm:
+                nd = config.diffusion
+                self.ndm = NeuralDiffusion(c, nd.k, nd.key_dim, nd.solver, nd.steps)
+            if config.fusion_zero_init:
                 self._zero_fusion_branches()
 
     def fusion_modules(self) -> list[nn.Module]:
@@ -83,8 +96,8 @@ class PlaceNet(nn.Module):
     def forward(self, batch: Batch) -> torch.Tensor:
         parts: list[torch.Tensor] = []
         mask = batch.token_mask
-        f2d = self.image_backbone(batch.images)[0] if uses_images(self.config) else None
-        f3d = self.point_backbone(batch) if uses_points(self.config) else None
+        f2d = self.image_backbone(batch.images)[0] if self.config.uses_images else None
+        f3d = self.point_backbone(batch) if self.config.uses_points else None
         if self.head == "fusion":
             if self.gfm_in is not None:
                 f2d, f3d, _ = self.gfm_in(f2d, f3d, mask)
@@ -94,20 +107,20 @@ class PlaceNet(nn.Module):
                 f2d = self.ndm(f2d)
             if self.gfm_out is not None:
                 f2d, f3d, f_gfm = self.gfm_out(f2d, f3d, mask)
-                if self.config["descriptor_gfm"]:
+                if self.config.descriptor_gfm:
                     parts.append(f_gfm)
         if f2d is not None:
             parts.append(self.fc_2d(self.gem_2d(f2d)))
         if f3d is not None:
             parts.append(self.fc_3d(self.gem_3d(f3d, mask)))
-        weights = self.config["block_weights"]
+        weights = self.config.block_weights
         if weights is not None:
-            names = descriptor_blocks(self.config)
+            names = self.config.descriptor_blocks
             parts = [
                 weights.get(name, 0.0) * F.normalize(part, dim=1)
                 for name, part in zip(names, parts, strict=True)
             ]
         descriptor = torch.cat(parts, dim=1)
-        if self.config["normalize_descriptor"]:
+        if self.config.normalize_descriptor:
             descriptor = F.normalize(descriptor, dim=1)
         return descriptor

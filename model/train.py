@@ -11,6 +11,7 @@ and var/train/<name>-<path hash>.resume.pt (optimizer state too; what --resume r
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import math
@@ -26,7 +27,7 @@ from tqdm import tqdm
 from model.augment import augment_image, augment_points
 from model.batch import collate
 from model.checkpoint import save_checkpoint
-from model.config import load_config, uses_calibration
+from model.config import ModelConfig, TrainingConfig, load_config
 from model.data import REPO_ROOT, PairSampler, TownFrames, ensure_town
 from model.losses import batch_hard_triplet_loss
 from model.network import PlaceNet, block_columns
@@ -35,37 +36,6 @@ from model.recall import recall_at_n
 from synth.readers.synthtown import read_synthtown
 
 DAYLIGHT = ("sun", "overcast", "clouds")
-
-TRAIN_DEFAULTS = {
-    "train_seeds": [1001, 1002, 1003, 1004, 1005, 1006],
-    # 120 frames (a 300 m route): with the 25 m threshold a random guess scores ~16 % R@1 here; on the
-    # 40-frame town 2001 used before it scored ~43 % and every LiDAR model saturated at 100.
-    "val_seed": 2002,
-    "eval_seeds": [3001, 3002],  # reserved for evaluation: recorded so nobody trains on them; never loaded
-    "frames": 80,
-    "val_frames": 120,
-    "epochs": 5,
-    "steps_per_epoch": 60,
-    "pairs": 8,
-    "lr": 1e-3,
-    "weight_decay": 1e-4,
-    "margin": 0.2,
-    "positive_m": 10.0,
-    "negative_m": 50.0,
-    "calib_dropout": 0.1,
-    # Weight of an extra batch-hard triplet loss on each modality block (2D, 3D GeM) of a multi-block
-    # descriptor, L2-normalised on its own (MinkLoc++'s per-modality losses). With the fused loss only (0)
-    # the image block of every fused model here died (GeM inputs all negative): docs/MODEL.md.
-    "block_loss_weight": 0.5,
-    # Curriculum: for the first N epochs anchors and positives come from daylight runs only (sun, overcast,
-    # clouds). With night / rain / snow pairs from the start (0) the image-only model collapsed (loss =
-    # margin, 37 AR@1 on the validation town against 81 with 3 daylight epochs).
-    "daylight_epochs": 3,
-    # Learning rate of the fusion modules (GFM, LFM, NDM) as a fraction of "lr". The authors train them at
-    # 1e-4 against 1e-3 for the point backbone (their tools/options.py: fusion_lr, cloud_lr); 1 = one rate.
-    "fusion_lr_scale": 1.0,
-    "seed": 0,
-}
 
 
 # The settings a `prfusion train` flag of the same name overrides (train_seeds is parsed on its own).
@@ -99,25 +69,20 @@ def resume_path(out: Path) -> Path:
     return REPO_ROOT / "var" / "train" / f"{out.stem}-{key}.resume.pt"
 
 
-def training_settings(config: dict, args: argparse.Namespace) -> dict:
-    settings = dict(TRAIN_DEFAULTS)
-    settings.update(config.get("training", {}))
-    for key in CLI_SETTINGS:
-        value = getattr(args, key, None)
-        if value is not None:
-            settings[key] = value
+def training_settings(config: ModelConfig, args: argparse.Namespace) -> TrainingConfig:
+    """The config's recipe with the flags given on the command line; checked (e.g. no evaluation town)."""
+    changes = {key: value for key in CLI_SETTINGS if (value := getattr(args, key, None)) is not None}
     if getattr(args, "train_seeds", None):
-        settings["train_seeds"] = [int(s) for s in args.train_seeds.split(",")]
-    overlap = set(settings["train_seeds"]) & ({settings["val_seed"]} | set(settings["eval_seeds"]))
-    if overlap:
-        raise ValueError(f"training seeds {sorted(overlap)} are also validation/evaluation towns")
-    return settings
+        changes["train_seeds"] = tuple(int(s) for s in args.train_seeds.split(","))
+    return dataclasses.replace(config.training, **changes)
 
 
-def make_batch(town: TownFrames, idx: np.ndarray, pre: PreprocessConfig, calibrated: bool, s: dict, rng):
+def make_batch(
+    town: TownFrames, idx: np.ndarray, pre: PreprocessConfig, calibrated: bool, s: TrainingConfig, rng
+):
     frames = []
     for i in idx:
-        calib = town.calib if calibrated and rng.random() >= s["calib_dropout"] else None
+        calib = town.calib if calibrated and rng.random() >= s.calib_dropout else None
         points, calib = augment_points(town.points[i], calib, rng)
         frames.append(prepare_frame(augment_image(town.images[i], rng), points, calib, pre))
     return collate(frames), torch.from_numpy(town.xy[idx])
@@ -154,40 +119,42 @@ def town_recall(model: PlaceNet, town: TownFrames, calibrated: bool) -> dict:
     return {"r1": per_run, "ar1": float(np.mean(list(per_run.values()))) if per_run else float("nan")}
 
 
-def block_losses(descriptors: torch.Tensor, xy: torch.Tensor, blocks: list[slice], s: dict) -> torch.Tensor:
+def block_losses(
+    descriptors: torch.Tensor, xy: torch.Tensor, blocks: list[slice], s: TrainingConfig
+) -> torch.Tensor:
     """``block_loss_weight`` x the batch-hard triplet loss of each modality block on its own (none for a
     one-block descriptor, whose block loss is the main loss)."""
-    if s["block_loss_weight"] == 0.0 or len(blocks) < 2:
+    if s.block_loss_weight == 0.0 or len(blocks) < 2:
         return descriptors.new_zeros(())
     total = descriptors.new_zeros(())
     for cols in blocks:
         block = torch.nn.functional.normalize(descriptors[:, cols], dim=1)
-        total = total + batch_hard_triplet_loss(block, xy, s["margin"], s["positive_m"], s["negative_m"]).loss
-    return s["block_loss_weight"] * total
+        total = total + batch_hard_triplet_loss(block, xy, s.margin, s.positive_m, s.negative_m).loss
+    return s.block_loss_weight * total
 
 
 def load_town(seed: int, frames: int) -> TownFrames:
     return TownFrames.load(read_synthtown(ensure_town(seed, frames)))
 
 
-def parameter_groups(model: PlaceNet, settings: dict) -> list[dict]:
+def parameter_groups(model: PlaceNet, settings: TrainingConfig) -> list[dict]:
     """Optimizer groups: the fusion modules at ``lr x fusion_lr_scale``, the rest at ``lr`` (one group when
     the scale is 1, so optimizer states saved before the setting existed still resume)."""
     fusion = [p for module in model.fusion_modules() for p in module.parameters()]
-    if settings["fusion_lr_scale"] == 1.0 or not fusion:
+    if settings.fusion_lr_scale == 1.0 or not fusion:
         return [{"params": list(model.parameters())}]
     fusion_ids = {id(p) for p in fusion}
     rest = [p for p in model.parameters() if id(p) not in fusion_ids]
-    return [{"params": rest}, {"params": fusion, "lr": settings["lr"] * settings["fusion_lr_scale"]}]
+    return [{"params": rest}, {"params": fusion, "lr": settings.lr * settings.fusion_lr_scale}]
 
 
-def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -> dict:
-    torch.manual_seed(settings["seed"])
+def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool, command: str) -> dict:
+    torch.manual_seed(settings.seed)
     model = PlaceNet(config)
     optimizer = torch.optim.Adam(
-        parameter_groups(model, settings), lr=settings["lr"], weight_decay=settings["weight_decay"]
+        parameter_groups(model, settings), lr=settings.lr, weight_decay=settings.weight_decay
     )
-    total_steps = settings["epochs"] * settings["steps_per_epoch"]
+    total_steps = settings.epochs * settings.steps_per_epoch
     schedule = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: 0.5 * (1 + math.cos(math.pi * min(step, total_steps) / total_steps))
     )
@@ -204,34 +171,37 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
         history, start_epoch, wall_before = state["history"], state["epoch"] + 1, state["wall_s"]
         print(f"resuming {out} after epoch {start_epoch}", file=sys.stderr)
 
-    towns = [load_town(seed, settings["frames"]) for seed in settings["train_seeds"]]
-    samplers = [PairSampler(t, settings["positive_m"], settings["negative_m"]) for t in towns]
+    towns = [load_town(seed, settings.frames) for seed in settings.train_seeds]
+    samplers = [PairSampler(t, settings.positive_m, settings.negative_m) for t in towns]
     daylight_samplers = (
-        [PairSampler(t, settings["positive_m"], settings["negative_m"], DAYLIGHT) for t in towns]
-        if settings["daylight_epochs"]
+        [PairSampler(t, settings.positive_m, settings.negative_m, DAYLIGHT) for t in towns]
+        if settings.daylight_epochs
         else samplers
     )
-    val_town = load_town(settings["val_seed"], settings["val_frames"])
-    calibrated = uses_calibration(config)
+    val_town = load_town(settings.val_seed, settings.val_frames)
+    calibrated = config.uses_calibration
     modality_blocks = [cols for name, cols in block_columns(config).items() if name in ("2d", "3d")]
     pre = model.preprocess_config
+    # The checkpoint's config records the recipe it was trained with (flags included).
+    trained_config = dataclasses.replace(config, training=settings)
+    recipe = settings.to_dict()
     started = time.time()
     meta: dict = {}
-    for epoch in range(start_epoch, settings["epochs"]):
+    for epoch in range(start_epoch, settings.epochs):
         model.train()
-        rng = np.random.default_rng([settings["seed"], epoch])
-        torch.manual_seed(settings["seed"] * 1000 + epoch)
-        epoch_samplers = daylight_samplers if epoch < settings["daylight_epochs"] else samplers
+        rng = np.random.default_rng([settings.seed, epoch])
+        torch.manual_seed(settings.seed * 1000 + epoch)
+        epoch_samplers = daylight_samplers if epoch < settings.daylight_epochs else samplers
         losses, active = [], []
-        bar = tqdm(range(settings["steps_per_epoch"]), desc=f"{config['variant']} epoch {epoch + 1}")
+        bar = tqdm(range(settings.steps_per_epoch), desc=f"{config.variant} epoch {epoch + 1}")
         for _ in bar:
             t = int(rng.integers(len(towns)))
             batch, xy = make_batch(
-                towns[t], epoch_samplers[t].sample(settings["pairs"], rng), pre, calibrated, settings, rng
+                towns[t], epoch_samplers[t].sample(settings.pairs, rng), pre, calibrated, settings, rng
             )
             descriptors = model(batch)
             stats = batch_hard_triplet_loss(
-                descriptors, xy, settings["margin"], settings["positive_m"], settings["negative_m"]
+                descriptors, xy, settings.margin, settings.positive_m, settings.negative_m
             )
             loss = stats.loss + block_losses(descriptors, xy, modality_blocks, settings)
             optimizer.zero_grad(set_to_none=True)
@@ -262,10 +232,8 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
             "trained": True,
             "command": command,
             "git_revision": git_revision(),
-            "data": {
-                k: settings[k] for k in ("train_seeds", "val_seed", "eval_seeds", "frames", "val_frames")
-            },
-            "settings": settings,
+            "data": {k: recipe[k] for k in ("train_seeds", "val_seed", "eval_seeds", "frames", "val_frames")},
+            "settings": recipe,
             "epochs_done": epoch + 1,
             "history": history,
             "val_ar1": val["ar1"],
@@ -273,7 +241,7 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
             "wall_s": round(wall, 1),
             "torch_threads": torch.get_num_threads(),
         }
-        sha = save_checkpoint(out, model, config, meta)
+        sha = save_checkpoint(out, model, trained_config, meta)
         state_file.parent.mkdir(parents=True, exist_ok=True)
         torch.save(
             {
@@ -286,7 +254,12 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
             },
             state_file,
         )
-        sidecar = {"variant": config["variant"], "checkpoint_sha256": sha, "config": config, **meta}
+        sidecar = {
+            "variant": config.variant,
+            "checkpoint_sha256": sha,
+            "config": trained_config.to_dict(),
+            **meta,
+        }
         out.with_suffix(".json").write_text(json.dumps(sidecar, indent=2) + "\n")
     return meta
 
@@ -353,7 +326,7 @@ def main(args: argparse.Namespace) -> int:
     meta = train(config, args.out, settings, args.resume, command)
     ar1 = meta.get("val_ar1", float("nan"))
     print(
-        f"trained {config['variant']}: {meta.get('epochs_done', 0)} epochs, val AR@1 {ar1:.1f}, "
+        f"trained {config.variant}: {meta.get('epochs_done', 0)} epochs, val AR@1 {ar1:.1f}, "
         f"{meta.get('wall_s', 0):.0f} s -> {args.out}"
     )
     return 0

@@ -1,9 +1,9 @@
 import torch
 
-from model.config import DEFAULT_CONFIG
+from model.config import AttentionConfig
 from model.fusion import GlobalFusion, LocalFusion, NeuralDiffusion, strided_indices
 
-ATT = {**DEFAULT_CONFIG["attention"], "heads": 2}
+ATT = AttentionConfig(heads=2)
 
 
 class _IdentityDiffusion(NeuralDiffusion):
@@ -43,7 +43,7 @@ def test_strided_indices_spread_and_stay_in_range():
 
 def test_gfm_is_deterministic_in_eval_and_random_in_training():
     torch.manual_seed(0)
-    gfm = GlobalFusion(16, ATT, 4, 4)
+    gfm = GlobalFusion(16, ATT, tokens_2d=4, tokens_3d=4)
     f2d, f3d = torch.randn(1, 40, 16), torch.randn(1, 50, 16)
     mask = torch.ones(1, 50, dtype=torch.bool)
     gfm.eval()
@@ -58,7 +58,7 @@ def test_gfm_merge_add_puts_f_gfm_on_the_skip_path_and_context_does_not():
     f2d, f3d = torch.randn(1, 40, 16), torch.randn(1, 50, 16)
     mask = torch.ones(1, 50, dtype=torch.bool)
     for merge in ("add", "context"):
-        gfm = GlobalFusion(16, ATT, 4, 4, merge=merge).eval()
+        gfm = GlobalFusion(16, ATT, tokens_2d=4, tokens_3d=4, merge=merge).eval()
         for mlp in (gfm.mlp_2d, gfm.mlp_3d):  # silence the MLP branch: only the skip path remains
             torch.nn.init.zeros_(mlp.fc2.weight)
             torch.nn.init.zeros_(mlp.fc2.bias)
@@ -77,7 +77,7 @@ def test_gfm_unit_tokens_make_f_gfm_blind_to_the_tokens_scale():
     f2d, f3d = torch.randn(2, 40, 16), torch.randn(2, 50, 16)
     mask = torch.ones(2, 50, dtype=torch.bool)
     for unit in (False, True):
-        gfm = GlobalFusion(16, ATT, 4, 4, merge="context", unit_tokens=unit).eval()
+        gfm = GlobalFusion(16, ATT, tokens_2d=4, tokens_3d=4, merge="context", unit_tokens=unit).eval()
         small, large = gfm(f2d, f3d, mask)[2], gfm(10 * f2d, 10 * f3d, mask)[2]
         if unit:
             assert torch.allclose(small, large, atol=1e-5) and small.norm(dim=-1).max() < 4

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from model.config import DEFAULT_CONFIG
+from model.config import AttentionConfig
 from model.layers import GeM, ManifoldMetric, MetricAttention, build_attention, gather_rows, gem
 
 
@@ -39,7 +39,7 @@ def _vanilla(x, att: MetricAttention, mask=None):
 
 def test_metric_attention_with_unit_metric_is_vanilla_attention():
     torch.manual_seed(0)
-    att = build_attention(16, {**DEFAULT_CONFIG["attention"], "heads": 4, "metric": "ones"})
+    att = build_attention(16, AttentionConfig(heads=4, metric="ones"))
     x = torch.randn(2, 7, 16)
     mask = torch.tensor([[True] * 7, [True] * 4 + [False] * 3])
     assert torch.allclose(att(x, mask), _vanilla(x, att, mask), atol=1e-6)
@@ -47,7 +47,7 @@ def test_metric_attention_with_unit_metric_is_vanilla_attention():
 
 def test_ode_metric_attention_differs_from_vanilla():
     torch.manual_seed(0)
-    att = build_attention(16, {**DEFAULT_CONFIG["attention"], "heads": 4})
+    att = build_attention(16, AttentionConfig(heads=4))
     x = torch.randn(1, 5, 16)
     assert not torch.allclose(att(x), _vanilla(x, att), atol=1e-4)
 

@@ -5,16 +5,24 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
-from model.checkpoint import DEFAULT_CHECKPOINT
-from model.config import MAIN_VARIANTS
+from model.checkpoint import CHECKPOINT_DIR, DEFAULT_CHECKPOINT
+from model.config import LEGACY_DEFAULTS, ModelConfig
 from model.embedder import Embedder
 from synth.rig import SYNTHTOWN_CALIBRATION
 
 EXPECTED_DIM = {"image-gem": 128, "points": 128, "late-fusion": 256, "prfusion": 384, "prfusion++": 384}
 
 
-@pytest.mark.parametrize("variant", MAIN_VARIANTS)
+SHIPPED = sorted(p.stem for p in CHECKPOINT_DIR.glob("*.pt"))
+
+
+def test_every_shipped_checkpoint_has_a_documented_size():
+    assert sorted(EXPECTED_DIM) == SHIPPED
+
+
+@pytest.mark.parametrize("variant", SHIPPED)
 def test_shipped_checkpoint_loads_and_embeds(variant):
     embedder = Embedder.load(DEFAULT_CHECKPOINT.parent / f"{variant}.pt")
     assert embedder.variant == variant
@@ -28,3 +36,13 @@ def test_shipped_checkpoint_loads_and_embeds(variant):
     assert descriptor.shape == (1, EXPECTED_DIM[variant])
     assert np.all(np.isfinite(descriptor))
     assert np.linalg.norm(descriptor[0]) == pytest.approx(1.0, abs=1e-4)
+
+
+@pytest.mark.parametrize("variant", SHIPPED)
+def test_stored_config_reads_back_as_stored(variant):
+    """The typed config of a shipped checkpoint keeps every stored value; the keys it predates take the
+    behaviour it was trained with (LEGACY_DEFAULTS), not today's defaults."""
+    stored = torch.load(CHECKPOINT_DIR / f"{variant}.pt", map_location="cpu", weights_only=True)["config"]
+    typed = ModelConfig.from_stored(stored).to_dict()
+    typed.pop("training")
+    assert typed == {**LEGACY_DEFAULTS, **stored}

@@ -3,8 +3,8 @@ import argparse
 import pytest
 
 from model.bench import cost_ratios
-from model.config import load_config
-from model.train import TRAIN_DEFAULTS, add_arguments, training_settings
+from model.config import TrainingConfig, load_config
+from model.train import add_arguments, training_settings
 
 
 def _args(*argv):
@@ -15,29 +15,29 @@ def _args(*argv):
 
 def test_cli_overrides_reach_the_settings():
     s = training_settings(load_config("prfusion++"), _args("--epochs", "2", "--train-seeds", "11,12"))
-    assert s["epochs"] == 2 and s["train_seeds"] == [11, 12] and s["margin"] == 0.2
-    assert s["positive_m"] == 10.0 and s["negative_m"] == 50.0 and s["lr"] == 1e-3
+    assert s.epochs == 2 and s.train_seeds == (11, 12) and s.margin == 0.2
+    assert s.positive_m == 10.0 and s.negative_m == 50.0 and s.lr == 1e-3
 
 
 def test_the_recipe_defaults_and_their_cli_switches():
     """Session 5's recipe is the default; `--daylight-epochs 0 --block-loss-weight 0` is the one before it
     (what the ablation table was trained with)."""
     s = training_settings(load_config("prfusion++"), _args())
-    assert s["daylight_epochs"] == 3 and s["block_loss_weight"] == 0.5
+    assert s.daylight_epochs == 3 and s.block_loss_weight == 0.5
     old = training_settings(
         load_config("prfusion++"), _args("--daylight-epochs", "0", "--block-loss-weight", "0")
     )
-    assert old["daylight_epochs"] == 0 and old["block_loss_weight"] == 0.0
-    assert s["fusion_lr_scale"] == 1.0
+    assert old.daylight_epochs == 0 and old.block_loss_weight == 0.0
+    assert s.fusion_lr_scale == 1.0
     slow = training_settings(load_config("prfusion++"), _args("--fusion-lr-scale", "0.1"))
-    assert slow["fusion_lr_scale"] == 0.1
+    assert slow.fusion_lr_scale == 0.1
 
 
 def test_training_on_an_evaluation_town_is_refused():
     with pytest.raises(ValueError, match="validation/evaluation"):
         training_settings(load_config("prfusion++"), _args("--train-seeds", "1001,3001"))
     with pytest.raises(ValueError, match="validation/evaluation"):
-        training_settings(load_config("prfusion++"), _args("--train-seeds", str(TRAIN_DEFAULTS["val_seed"])))
+        training_settings(load_config("prfusion++"), _args("--train-seeds", str(TrainingConfig().val_seed)))
 
 
 def test_cost_ratios_against_late_fusion():

@@ -111,14 +111,15 @@ def test_image_augmentation_changes_pixels_keeps_shape():
 
 
 def test_block_losses_score_each_modality_block_on_its_own():
-    from model.train import TRAIN_DEFAULTS, block_losses
+    from model.config import TrainingConfig
+    from model.train import block_losses
 
     torch.manual_seed(0)
     xy = torch.tensor([[0.0, 0.0], [3.0, 0.0], [100.0, 0.0], [103.0, 0.0]])
     desc = torch.randn(4, 8)
     blocks = [slice(0, 4), slice(4, 8)]
-    off = {**TRAIN_DEFAULTS, "block_loss_weight": 0.0}
-    on = {**TRAIN_DEFAULTS, "block_loss_weight": 0.5}
+    off = TrainingConfig(block_loss_weight=0.0)
+    on = TrainingConfig(block_loss_weight=0.5)
     assert float(block_losses(desc, xy, blocks, off)) == 0.0
     assert float(block_losses(desc, xy, blocks[:1], on)) == 0.0  # one block: the main loss already
     expected = sum(
@@ -136,17 +137,17 @@ def test_block_losses_score_each_modality_block_on_its_own():
 def test_fusion_lr_scale_puts_every_fusion_parameter_and_only_those_in_a_slower_group():
     from model_testdata import TINY
 
-    from model.config import load_config
+    from model.config import TrainingConfig, load_config
     from model.network import PlaceNet
-    from model.train import TRAIN_DEFAULTS, parameter_groups
+    from model.train import parameter_groups
 
     net = PlaceNet(load_config("prfusion++", TINY))
-    assert len(parameter_groups(net, TRAIN_DEFAULTS)) == 1  # the default: one rate, old states resume
-    rest, fusion = parameter_groups(net, {**TRAIN_DEFAULTS, "fusion_lr_scale": 0.1})
-    assert fusion["lr"] == pytest.approx(0.1 * TRAIN_DEFAULTS["lr"]) and "lr" not in rest
+    assert len(parameter_groups(net, TrainingConfig())) == 1  # the default: one rate, old states resume
+    rest, fusion = parameter_groups(net, TrainingConfig(fusion_lr_scale=0.1))
+    assert fusion["lr"] == pytest.approx(0.1 * TrainingConfig().lr) and "lr" not in rest
     names = {id(p): n for n, p in net.named_parameters()}
     fusion_names = {names[id(p)] for p in fusion["params"]}
     assert fusion_names and all(n.split(".")[0] in ("gfm_in", "gfm_out", "lfm", "ndm") for n in fusion_names)
     assert {names[id(p)] for p in rest["params"]} == set(names.values()) - fusion_names
     baseline = PlaceNet(load_config("late-fusion", TINY))
-    assert len(parameter_groups(baseline, {**TRAIN_DEFAULTS, "fusion_lr_scale": 0.1})) == 1
+    assert len(parameter_groups(baseline, TrainingConfig(fusion_lr_scale=0.1))) == 1
