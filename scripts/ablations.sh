@@ -2,10 +2,10 @@
 # The ablation table of docs/RESULTS.md: trains each paper ablation of prfusion++ with the shipped five's budget and
 # recipe (10 epochs x 60 steps, today's training defaults) on the SynthTown training towns, then scores every one
 # through the HTTP API on the held-out towns with scripts/results.sh. The full model's row is prfusion++-paper
-# (DEFAULT_CONFIG, the paper's network each ablation changes one thing of; shipped as prfusion++ until session 8,
+# (the default ModelConfig, the paper's network each ablation changes one thing of; shipped as prfusion++ until session 8,
 # when prfusion++ got gated, zero-initialised fusion branches). At the shipped budget the no-LFM row is the shipped
 # prfusion.pt (the same network: training here is deterministic and the variant name enters only labels,
-# docs/MODEL.md), copied in unless CKPT_DIR has it.
+# docs/experiments/2026-12-14-shipped-checkpoints-training.md), copied in unless CKPT_DIR has it.
 # A training whose sidecar has fewer than EPOCHS epochs (an interrupted run) is resumed, a finished one skipped.
 #   usage: scripts/ablations.sh [OUT_DIR=var/results] ; env CKPT_DIR (var/ablations10), EPOCHS (10), STEPS (60),
 #          JOBS (2 trainings side by side, one torch thread each), RECIPE (extra `prfusion train` flags),

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Every given checkpoint on the held-out towns, in-process, query by query (docs/MODEL.md § "Six held-out
-# towns"): renders any missing town, scores each checkpoint with `python -m model.evaluate --hits`, and writes the
+# Every given checkpoint on the held-out towns, in-process, query by query
+# (docs/experiments/2026-12-15-six-heldout-towns-and-the-gfm.md): renders any missing town, scores each checkpoint with `python -m model.evaluate --hits`, and writes the
 # paired comparison against REFERENCE to OUT/heldout-paired.md. The HTTP tables are scripts/results.sh's job; this
 # is the cheap way to put many models side by side on more queries than two towns hold.
 #   usage: scripts/heldout.sh OUT_DIR CHECKPOINT.pt... ; env TOWNS ("3001 3002 3003 3004 3005 3006"),
