@@ -42,7 +42,7 @@ ImagePerturbation = Callable[[np.ndarray, str, int], np.ndarray]
 
 @dataclass
 class EvalOptions:
-    """Everything one `prfusion eval` run needs; defaults follow DESIGN section 6 / issue 6."""
+    """Everything one `prfusion eval` run needs; defaults follow docs/ARCHITECTURE.md § Contracts."""
 
     server: str
     dataset: Path

@@ -1,6 +1,6 @@
 """`python -m evaluation.paired`: is one model's top-1 really better than another's on the same queries?
 
-At AR@1 near 99 % two models differ by a handful of queries, and a difference of 0.4 points on one town
+When both are right on almost every query, two models differ by a handful, and a difference on one town
 can be the luck of a few frames. Each `report.json` keeps every query's answers, so two models evaluated
 on the same towns can be compared query by query: how many queries only the reference gets right
 (wins), how many only the other model gets right (losses), and the exact two-sided McNemar (sign) test

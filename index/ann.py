@@ -10,8 +10,8 @@ store guards it with a reader/writer lock (many searches at once, mutations excl
   the vectors it is built from (a sample), so it is only ever made by :meth:`PlaceIndex.build`; the store
   re-trains it when the store has grown enough that the cells are too coarse. Fast-scan ignores FAISS ID
   selectors, so tombstones and section filters are applied to an over-fetched candidate list instead.
-* ``hnsw``: ``IndexIDMap2(IndexHNSWFlat)``. At 1M random 384-d vectors it needed ef 1024 and 10 ms for
-  the recall ``ivf`` reaches in 0.8 ms, and 49 minutes to build against 2 (docs/BENCHMARKS.md).
+* ``hnsw``: ``IndexIDMap2(IndexHNSWFlat)``. At a million vectors it needs a far larger ``ef`` and
+  search time for the recall ``ivf`` reaches, and far longer to build (docs/BENCHMARKS.md § Index).
 
 HNSW and IVF cannot remove, so deleted seqs become tombstones that every search excludes (HNSW with an
 ``IDSelector``; the graph still routes through them), and the store compacts the index when tombstones
@@ -53,7 +53,7 @@ class AnnConfig:
     ef_construction: int = 200
     ef_search: int = 128
     ivf_nlist: int = 0  # 0: the power of two nearest 4 sqrt(places) at build time
-    ivf_nprobe: int = 0  # 0: nlist / 8 (recall@1 1.0 on 1M random revisit queries, docs/BENCHMARKS.md)
+    ivf_nprobe: int = 0  # 0: nlist / 8 (its recall: docs/BENCHMARKS.md § Index)
     ivf_k_factor: int = 4  # PQ candidates re-ranked exactly per requested neighbour
     ivf_min_places: int = 1_000  # too few vectors to train cells below this: such a store stays flat
     exact_section_max: int = 20_000

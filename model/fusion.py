@@ -206,8 +206,8 @@ class NeuralDiffusion(nn.Module):
 
     def diffuse(self, x: torch.Tensor) -> torch.Tensor:
         """A X as one dense B×L×L by B×L×C product. The similarity behind A is dense L×L already;
-        gathering each token's K neighbours instead built a B×L×K×C tensor (15 MB at batch 4) whose
-        allocation and page faults cost 5x the product (docs/MODEL.md § Speed)."""
+        gathering each token's K neighbours instead built a B×L×K×C tensor whose allocation and page
+        faults cost more than the product (docs/experiments/2026-12-14-network-speed.md)."""
         return torch.bmm(self.adjacency(x), x)
 
     def dynamics(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:

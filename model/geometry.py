@@ -1,6 +1,6 @@
 """Sensor geometry shared by SynthTown, the model's preprocessing and the evaluation.
 
-Conventions (DESIGN section 4): the LiDAR frame is x forward, y left, z up; the camera uses OpenCV
+Conventions: the LiDAR frame is x forward, y left, z up; the camera uses OpenCV
 axes (x right, y down, z forward) and ``T_cam_lidar`` maps LiDAR coordinates into the camera frame,
 so ``p_cam = R @ p_lidar + t`` and ``u = fx * x / z + cx``, ``v = fy * y / z + cy``.
 """

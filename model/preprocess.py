@@ -115,7 +115,7 @@ def canonical_order(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     """Indices sorting points by (voxel cell, x, y, z, intensity): the same set gives the same order.
 
     The cell is one packed int64 key whose order is the lexicographic order of (cx, cy, cz). Sorting
-    by (cell, x) is 3x cheaper than by all five keys; the few runs of points sharing cell and x (a
+    by (cell, x) is much cheaper than by all five keys; the few runs of points sharing cell and x (a
     float32 scan has one or two per frame) are then ordered by (y, z, intensity) among themselves.
     """
     cells = np.floor(points[:, :3] / voxel_size_m).astype(np.int64) + _OFFSET

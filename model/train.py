@@ -284,7 +284,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--daylight-epochs",
         dest="daylight_epochs",
         type=int,
-        help="first N epochs pair daylight runs only (default 3; 0 = the recipe before session 5)",
+        help="first N epochs pair daylight runs only (default 3; 0 = no curriculum)",
     )
     parser.add_argument(
         "--block-loss-weight",
@@ -302,7 +302,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--threads",
         type=int,
         default=1,
-        help="torch CPU threads (1: on a shared 2-core machine, 2 threads ran 8x slower)",
+        help="torch CPU threads (1: on a shared 2-core machine more threads ran slower; docs/MODEL.md)",
     )
 
 

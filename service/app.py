@@ -1,4 +1,4 @@
-"""``create_app(settings)``: the FastAPI application of API v1 (DESIGN section 5).
+"""``create_app(settings)``: the FastAPI application of API v1 (docs/ARCHITECTURE.md).
 
 The lifespan starts loading the model and the store in the background (``/readyz`` is 503 until
 both are loaded) and closes them at shutdown. Middleware, outermost first: request id + metrics +

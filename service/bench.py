@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--queries",
         type=int,
-        default=64,  # ~2.5 s at one client: shorter runs moved the 16-vs-1 ratio by ~0.1
+        default=64,  # long enough at one client that the 16-vs-1 ratio holds between runs
         help=f"queries per client count level (at least {_PER_CLIENT} per client)",
     )
     parser.add_argument("--frames", type=int, default=32, help="database frames to enroll")

@@ -30,7 +30,7 @@ class Settings(BaseSettings):
     api_keys: str = Field("", repr=False)  # "reader:TOKEN,operator:TOKEN,admin:TOKEN"
     keys_file: Path | None = None  # same format, one or more per line, '#' comments
 
-    # Limits (DESIGN section 5).
+    # Limits (API v1, docs/ARCHITECTURE.md § Contracts).
     max_body_bytes: int = Field(32 * MiB, ge=1024)
     max_image_side: int = Field(4096, ge=16)  # each of width and height: 4096 x 4096 px at most
     min_image_side: int = Field(16, ge=1)
@@ -45,7 +45,7 @@ class Settings(BaseSettings):
     # Two inference workers of one torch thread each, each a process with its own copy of the model:
     # on the 2-core reference box two forward passes run side by side under load, while a lone client
     # keeps the one-thread latency (docs/BENCHMARKS.md, HTTP). Threads of one process (processes
-    # off) share a GIL with each other and the HTTP side: 41-44 against 49-54 queries/s at 16 clients.
+    # off) share a GIL with each other and the HTTP side and serve fewer queries/s at many clients.
     # 0 torch threads: all cores, shared among the workers.
     workers: int = Field(2, ge=1, le=8)  # inference workers (micro-batching threads, one process each)
     inference_processes: bool = True  # False: the workers are threads sharing this process's model

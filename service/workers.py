@@ -3,8 +3,8 @@ parallel.
 
 A forward pass of PRFusion++ is ~2 000 small torch ops, and torch holds Python's GIL while it
 dispatches each of them; in the server the HTTP side (event loop, upload parsing, decoding, search)
-needs the same GIL. With inference threads, 16 clients got 41-44 queries/s on the 2-core box; with
-one process per worker 49-54 (docs/BENCHMARKS.md, HTTP). Each worker here is a spawned process
+needs the same GIL, so at many clients inference threads serve fewer queries/s than one process per
+worker (docs/BENCHMARKS.md, HTTP). Each worker here is a spawned process
 with its own interpreter and model; the service's micro-batching threads hand it decoded frames
 over a pipe (~1 MB a frame) and get descriptors back. Preprocessing runs in the worker too, next to the model.
 
@@ -45,9 +45,9 @@ def _keep_freed_memory() -> None:
     """Let glibc reuse freed blocks instead of returning them to the kernel after every op.
 
     By default a tensor over ~128 kB is its own mmap, unmapped when freed, so each forward pass
-    page-faults its activations in afresh (a 3.8 MB tensor: 1.3 ms of faults, 0.15 ms when reused).
-    Keeping up to 256 MB of freed memory per worker costs little next to its ~300 MB and took ~10 %
-    off a batch-1 forward pass when measured (25.6 -> 22.8 ms, before NDM's gather became a product).
+    page-faults its activations in afresh, which costs several times what reusing them does. Keeping up
+    to 256 MB of freed memory per worker costs little next to the model's own memory and makes a
+    batch-1 forward pass cheaper.
     """
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
@@ -58,8 +58,8 @@ def _keep_freed_memory() -> None:
 
 def _warm_up(embedder: Any) -> None:
     """One throw-away forward pass before reporting ready: the first pass of a fresh process sets up
-    oneDNN kernels and allocator pools (42 against 26 ms at batch 1 when measured), which the first
-    client's request should not pay for."""
+    oneDNN kernels and allocator pools and is much slower than the next, which the first client's
+    request should not pay for."""
     from synth.rig import SYNTHTOWN_CALIBRATION
 
     rng = np.random.default_rng(0)

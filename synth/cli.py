@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed", type=int, required=True, help="town seed (evaluation and training towns differ)"
     )
-    parser.add_argument("--out", required=True, help="output directory (DESIGN section 4 layout)")
+    parser.add_argument("--out", required=True, help="output directory (the SynthTown layout)")
     parser.add_argument(
         "--frames",
         type=_positive,

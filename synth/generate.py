@@ -1,4 +1,4 @@
-"""Render SynthTown datasets — to disk in the DESIGN §4 layout, or lazily in memory for training.
+"""Render SynthTown datasets — to disk in the SynthTown layout, or lazily in memory for training.
 
 Every random choice is seeded from (town seed, run name, frame index), so a frame's bytes do not
 depend on thread scheduling or on which other runs are rendered: the same seed gives identical files.

@@ -1,4 +1,4 @@
-"""The SynthTown on-disk layout (DESIGN section 4): paths, and byte-stable writers for each file.
+"""The SynthTown on-disk layout (docs/ARCHITECTURE.md): paths, and byte-stable writers for each file.
 
 Everything that writes a dataset goes through here so the reader and the generator cannot drift apart,
 and so the same arrays always give the same bytes (fixed PNG compression, fixed float formatting).
@@ -21,7 +21,7 @@ IMAGES_DIR = "images"
 POINTS_DIR = "points"
 POSES_HEADER = "frame,x,y,z,yaw,timestamp"
 # Fixed PNG settings, so the same image always gives the same bytes. Level 1 + run-length strategy
-# encodes ~2× faster than the default and, on these noisy renders, ~10 % smaller.
+# encodes faster than the default and, on these noisy renders, smaller.
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 
 

@@ -97,7 +97,7 @@ class Hits:
 
 
 def rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """``v @ R.T`` for N×3 ``v`` without BLAS (OpenBLAS is ~10× slower on tall-skinny products)."""
+    """``v @ R.T`` for N×3 ``v`` without BLAS (OpenBLAS is much slower on tall-skinny products)."""
     return v[:, :1] * R[:, 0] + v[:, 1:2] * R[:, 1] + v[:, 2:3] * R[:, 2]
 
 
@@ -146,7 +146,7 @@ class Renderer:
             o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, np.uint32)),
         )
         self._cam_origin, cam_dirs = camera_rays_lidar_frame(calib)
-        self._cam_dirs = cam_dirs.astype(np.float32)  # float32 halves the shading cost
+        self._cam_dirs = cam_dirs.astype(np.float32)  # float32: cheaper shading
         self._lidar_dirs = self.lidar.directions().astype(np.float32)
         self.cast(np.zeros(3), self._lidar_dirs[:1])  # builds the BVH now, not racily in worker threads
 

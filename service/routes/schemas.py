@@ -1,4 +1,4 @@
-"""Request and response models of API v1 (DESIGN section 5), with the examples shown in /docs."""
+"""Request and response models of API v1 (docs/ARCHITECTURE.md), with the examples shown in /docs."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Reader for the SynthTown on-disk layout (DESIGN section 4), which is also what `prfusion eval` reads.
+"""Reader for the SynthTown on-disk layout (docs/ARCHITECTURE.md), which is also what `prfusion eval` reads.
 
 Only the manifest, calib.json and poses.csv are read up front; images and scans are read when a frame
 is asked for, so opening a large dataset is instant.

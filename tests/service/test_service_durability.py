@@ -1,4 +1,4 @@
-"""A place acknowledged with 2xx survives kill -9 of `prfusion serve` (DESIGN section 5)."""
+"""A place acknowledged with 2xx survives kill -9 of `prfusion serve` (docs/ARCHITECTURE.md § Contracts)."""
 
 from __future__ import annotations
 

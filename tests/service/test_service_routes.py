@@ -1,4 +1,4 @@
-"""Every route of API v1 through a real uvicorn server (DESIGN section 5)."""
+"""Every route of API v1 through a real uvicorn server (docs/ARCHITECTURE.md § Contracts)."""
 
 from __future__ import annotations
 
