@@ -27,7 +27,6 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 Head = Literal["fusion", "late", "image", "points"]
 # Fixed-step torchdiffeq solvers only: adaptive ones have unbounded inference cost.
 FIXED_STEP_SOLVERS = ("euler", "midpoint", "rk4", "explicit_adams", "implicit_adams")
-Solver = Literal["euler", "midpoint", "rk4", "explicit_adams", "implicit_adams"]
 
 
 def _check_value(value: Any, hint: Any, where: str) -> Any:
@@ -242,8 +241,9 @@ class ModelConfig(_Section):
     # How F ⊕ f_GFM enters the per-modality MLP (paper eq. mlp2d/mlp3d). "context": F' = F + MLP_delta(F +
     # f_GFM), the global context reaches the tokens only through the MLP branch. "add": F' = MLP(F + f_GFM)
     # with the residual MLP, so f_GFM also rides the skip path and is added raw to every token and hence to
-    # the GeM pools; it trained worse (docs/experiments/), so "context" is the default and "add" the
-    # ablation `prfusion++-gfm-add`. Checkpoints without the key were trained "add" (LEGACY_DEFAULTS).
+    # the GeM pools; it trained worse (docs/experiments/2026-12-14-gfm-merge.md), so "context" is the
+    # default and "add" the ablation `prfusion++-gfm-add`. Checkpoints without the key were trained "add"
+    # (LEGACY_DEFAULTS).
     gfm_merge: Literal["add", "context"] = "context"
     # True: the GFM's sampled and pooled tokens are L2-normalised before its attention (the authors'
     # use_l2norm_before_fusion), so f_GFM summarises unit-length tokens. False (the shipped models): raw

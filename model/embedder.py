@@ -44,7 +44,7 @@ class Embedder:
         self.checkpoint_sha256: str = checkpoint_sha256
         self.uses_calibration: bool = config.uses_calibration
         # Forward passes of at most 8 frames: per-frame network cost is near its lowest from 2 to 8 on the
-        # 2-core CPU and rises beyond (docs/experiments/, `prfusion bench model`).
+        # 2-core CPU and rises beyond (docs/experiments/2026-12-14-network-speed.md).
         self.max_batch: int = 8
         self.preprocess_config: PreprocessConfig = config.preprocess
         self._uses_images = config.uses_images

@@ -126,3 +126,12 @@ def test_a_checkpoint_without_a_training_section_takes_its_recorded_settings(tmp
     torch.save(payload, path)
     training = read_checkpoint(path)["config"].training
     assert training.epochs == 10 and training.lr == 0.002 and training.pairs == TrainingConfig().pairs
+
+
+def test_keys_a_stored_config_predates_take_the_behaviour_it_was_trained_with():
+    stored = load_config("prfusion++", SMALL).to_dict()
+    for key in ("gfm_merge", "gfm_gate", "fusion_zero_init", "training"):
+        del stored[key]
+    old = ModelConfig.from_stored(stored)
+    assert old.gfm_merge == "add" and not old.gfm_gate and not old.fusion_zero_init
+    assert ModelConfig.from_dict(stored).gfm_merge == "context"  # today's default, for new configs
