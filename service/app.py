@@ -16,6 +16,7 @@ from service.limits import BodySizeLimitMiddleware
 from service.observability import RequestContextMiddleware
 from service.problems import ProblemBody, install_problem_handlers
 from service.routes import health, info, places, query, rigs
+from service.routes.console import install_console
 from service.settings import Settings
 from service.state import (
     EmbedderFactory,
@@ -29,7 +30,11 @@ from service.state import (
 DESCRIPTION = """Camera + LiDAR place recognition (PRFusion / PRFusion++).
 
 Send `Authorization: Bearer <token>`; roles are reader < operator < admin. Every error is
-`application/problem+json` with `type`, `title`, `status` and `detail`."""
+`application/problem+json` with `type`, `title`, `status` and `detail`.
+
+`GET /v1/whoami` tells the role of a key; the operator console at `/` uses it to offer only what the
+role may do (the routes still enforce it). `GET /v1/stats` summarises the service's own metrics for
+readers (`/metrics` answers loopback clients only)."""
 
 
 def create_app(
@@ -55,6 +60,8 @@ def create_app(
         version="1.0.0",
         description=DESCRIPTION,
         lifespan=lifespan,
+        docs_url=None,  # served offline by install_console, with vendored assets
+        redoc_url=None,
         openapi_tags=[{"name": n} for n in ("query", "places", "rigs", "info", "health")],
     )
     app.state.service = state
@@ -62,6 +69,7 @@ def create_app(
     install_problem_handlers(app)
     for module in (health, info, rigs, places, query):
         app.include_router(module.router)
+    install_console(app)
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(RequestContextMiddleware, metrics=state.metrics)
     _register_problem_schema(app)

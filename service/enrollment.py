@@ -7,6 +7,7 @@ refused request changes nothing.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 from dataclasses import dataclass
 
@@ -18,6 +19,7 @@ from service.frames import RigChoice, choose_rig
 from service.problems import Problem
 from service.routes.schemas import EnrollMeta
 from service.state import ServiceState
+from service.thumbnails import save_thumbnails
 
 
 @dataclass
@@ -97,7 +99,19 @@ async def enroll(state: ServiceState, inputs: list[EnrollInput], replace: bool =
         for i, outcome in zip(pending, outcomes, strict=True):
             results[i] = EnrollResult(outcome.place, outcome.status, choices[i].lfm)
         await state.refresh_places()
-    return [result for result in results if result is not None]
+    done = [result for result in results if result is not None]
+    await store_thumbnails(state, [(r.record, item.frame) for r, item in zip(done, inputs, strict=True)])
+    return done
+
+
+async def store_thumbnails(state: ServiceState, enrolled: list[tuple[PlaceRecord, DecodedFrame]]) -> None:
+    """Keep a preview of each enrolled place (also of an unchanged one, in case it was enrolled while
+    thumbnails were off); encoded on the CPU pool, written on the store thread."""
+    if state.thumbnails is None or not enrolled:
+        return
+    loop = asyncio.get_running_loop()
+    rows = [(rec.place_id, rec.section, rec.frame_sha256, frame.image) for rec, frame in enrolled]
+    await loop.run_in_executor(state.cpu_pool, save_thumbnails, state.thumbnails, rows)
 
 
 def _record(place_id: str, item: EnrollInput, choice: RigChoice, descriptor) -> PlaceRecord:

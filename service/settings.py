@@ -57,6 +57,9 @@ class Settings(BaseSettings):
     index_ann: Literal["ivf", "hnsw", "flat"] = "ivf"
     index_flat_max: int = Field(50_000, ge=0)
 
+    # A 160x120 JPEG of each enrolled place's image for the console (service/thumbnails.py).
+    thumbnails: bool = True
+
     log_level: str = "info"
     demo: bool = False
 

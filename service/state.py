@@ -85,6 +85,8 @@ class ServiceState:
         self._on_ready = on_ready
         self.embedder: EmbedderLike | None = None
         self.store: Any = None
+        self.thumbnails: Any = None  # index.thumbnails.ThumbnailStore, or None when off
+        self.started_at = time.time()
         self.inference: InferenceQueue | None = None
         self.model_processes: list[Any] = []  # service.workers.ModelProcess when inference_processes
         self.store_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="prfusion-store")
@@ -111,6 +113,7 @@ class ServiceState:
             self.model_processes = self._start_model_processes(embedder)
             store = loading_store.result()
             self.embedder, self.store = embedder, store
+            self.thumbnails = self.store_pool.submit(self._open_thumbnails, store).result()
             batch = max(1, min(self.settings.micro_batch_size, int(getattr(embedder, "max_batch", 64) or 64)))
             staged = hasattr(embedder, "prepare") and hasattr(embedder, "embed_prepared")
             in_processes = bool(self.model_processes)
@@ -150,6 +153,19 @@ class ServiceState:
             },
         )
 
+    def _open_thumbnails(self, store: Any) -> Any:
+        """Open the thumbnail store and drop leftovers of places deleted without their thumbnail."""
+        from service.thumbnails import open_thumbnails
+
+        thumbnails = open_thumbnails(self.settings)
+        if thumbnails is not None and hasattr(store, "get_many"):
+            pruned = thumbnails.prune(lambda ids: store.get_many(ids).keys())
+            if pruned:
+                log.info(
+                    "pruned thumbnails of deleted places", extra={"event": "thumbnails_pruned", "n": pruned}
+                )
+        return thumbnails
+
     def _start_model_processes(self, embedder: EmbedderLike) -> list[Any]:
         """The inference worker processes, when configured and the model came from a checkpoint file
         (an injected test double stays in-process)."""
@@ -184,6 +200,8 @@ class ServiceState:
             process.close()
         if self.store is not None:
             self.store_pool.submit(self.store.close).result()
+        if self.thumbnails is not None:
+            self.store_pool.submit(self.thumbnails.close).result()
         self.store_pool.shutdown(wait=True)
         self.cpu_pool.shutdown(wait=True)
 

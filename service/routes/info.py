@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, Depends
 
+from index.db import DB_FILENAME
+from index.thumbnails import THUMBNAILS_FILENAME
 from service.problems import problem_responses
 from service.routes.deps import ready_service, require_admin, require_reader
 from service.routes.schemas import InfoResponse
@@ -23,6 +26,7 @@ router = APIRouter(tags=["info"])
 )
 async def info(state: ServiceState = Depends(ready_service)) -> InfoResponse:
     index_info: dict[str, Any] = await state.in_store(state.store.info)
+    thumbnails = None if state.thumbnails is None else await state.in_store(state.thumbnails.stats)
     places = int(index_info.get("places", await state.refresh_places()))
     state.metrics.places.set(places)
     embedder = state.embedder
@@ -37,6 +41,8 @@ async def info(state: ServiceState = Depends(ready_service)) -> InfoResponse:
         index_type=index_info.get("index_type"),
         places=places,
         index=_json_safe(index_info),
+        thumbnails={"enabled": thumbnails is not None, **(thumbnails or {})},
+        storage_bytes=await state.in_store(storage_bytes, state.settings.data_dir),
         limits={
             "max_body_bytes": settings.max_body_bytes,
             "max_image_side": limits.max_image_side,
@@ -66,6 +72,31 @@ async def snapshot(state: ServiceState = Depends(ready_service)) -> dict[str, An
 )
 async def rebuild(state: ServiceState = Depends(ready_service)) -> dict[str, Any]:
     return _json_safe(await state.in_store(state.store.rebuild))
+
+
+def storage_bytes(data_dir: Path) -> dict[str, int]:
+    """Bytes on disk of the data directory's files by part (places database, snapshot, thumbnails)."""
+    parts = {"places": 0, "thumbnails": 0, "snapshot": 0, "other": 0}
+    try:
+        files = [f for f in Path(data_dir).iterdir() if f.is_file()]
+    except OSError:
+        files = []
+    for f in files:
+        name = f.name
+        part = (
+            "thumbnails"
+            if name.startswith(THUMBNAILS_FILENAME)
+            else "places"
+            if name.startswith(DB_FILENAME)
+            else "snapshot"
+            if "snapshot" in name or name.endswith(".faiss")
+            else "other"
+        )
+        try:
+            parts[part] += f.stat().st_size
+        except OSError:
+            continue
+    return {**parts, "total": sum(parts.values())}
 
 
 def _json_safe(value: Any) -> Any:

@@ -167,6 +167,8 @@ async def list_places(
 async def delete_place(place_id: str = PlaceId, state: ServiceState = Depends(ready_service)) -> Response:
     if not await state.in_store(state.store.delete, place_id):
         raise not_found(f"place {place_id!r} is not enrolled")
+    if state.thumbnails is not None:
+        await state.in_store(state.thumbnails.delete, place_id)
     await state.refresh_places()
     return Response(status_code=204)
 
@@ -195,5 +197,7 @@ async def delete_section(section: str = Section, state: ServiceState = Depends(r
     removed = await state.in_store(state.store.delete_section, section)
     if removed == 0:
         raise not_found(f"section {section!r} has no places")
+    if state.thumbnails is not None:
+        await state.in_store(state.thumbnails.delete_section, section)
     await state.refresh_places()
     return Response(status_code=204)

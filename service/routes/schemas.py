@@ -202,3 +202,13 @@ class InfoResponse(BaseModel):
     places: int
     index: dict = Field(description="the store's full info()")
     limits: dict[str, int]
+    thumbnails: dict = Field(
+        default_factory=dict,
+        examples=[{"enabled": True, "count": 240, "jpeg_bytes": 1_310_720, "file_bytes": 1_404_928}],
+        description="place thumbnails (GET /v1/places/{id}/thumbnail): on or off, how many, their bytes",
+    )
+    storage_bytes: dict[str, int] = Field(
+        default_factory=dict,
+        examples=[{"places": 4_096, "thumbnails": 8_192, "snapshot": 2_048, "other": 0, "total": 14_336}],
+        description="bytes on disk in the data directory, by part; thumbnails included",
+    )
