@@ -20,6 +20,7 @@ from index.types import PlaceRecord
 from service.decode import frame_sha256
 from service.settings import ROLES, parse_keys
 from service.state import ServiceState
+from service.thumbnails import save_thumbnails
 
 log = logging.getLogger("prfusion.service")
 DEMO_SECTION = "demo"
@@ -56,6 +57,7 @@ def enroll_demo_section(state: ServiceState, seed: int = DEMO_SEED, frames: int 
     dataset = synthtown_dataset(seed, frames=frames, conditions=("sun",))
     run = next(r for r in dataset.runs if r.role == "database")
     records: list[PlaceRecord] = []
+    previews: list[tuple[str, str, str, np.ndarray]] = []  # for the console's thumbnails
     batch: list = []
     for i in tqdm(range(len(run)), desc="demo map", unit="frame", file=sys.stderr):
         frame = run[i]
@@ -81,8 +83,10 @@ def enroll_demo_section(state: ServiceState, seed: int = DEMO_SEED, frames: int 
                         tags={"run": run.name, "town_seed": str(seed)},
                     )
                 )
+                previews.append((records[-1].place_id, DEMO_SECTION, sha_i, f.image))
             batch = []
     state.store_pool.submit(store.add, records).result()
+    save_thumbnails(state.thumbnails, previews)
     log.info(
         "demo section enrolled",
         extra={
@@ -115,6 +119,7 @@ def banner(tokens: dict[str, str], keys_path: Path, created: bool, host: str, po
     lines = [
         "",
         f"PRFusion demo service on http://{host}:{port}  (API docs: http://{host}:{port}/docs)",
+        f"operator console: http://{host}:{port}/  (sign in with a key below)",
         f"dev keys {'generated into' if created else 'read from'} {keys_path} (mode 0600):",
         *(f"  {role:<8} {tokens.get(role, '(none)')}" for role in ROLES),
         "",

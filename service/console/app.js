@@ -599,7 +599,6 @@ async function describeRun() {
           input.type = "number";
           input.step = "any";
           input.name = field;
-          input.required = field !== "yaw";
           input.setAttribute("aria-label", `${field} of ${stem}`);
           td.append(input);
           tr.append(td);

@@ -23,6 +23,9 @@ PROTECTED = [
     ("POST", "/v1/descriptors", "reader"),
     ("POST", "/v1/admin/snapshot", "admin"),
     ("POST", "/v1/admin/rebuild", "admin"),
+    ("GET", "/v1/whoami", "reader"),
+    ("GET", "/v1/stats", "reader"),
+    ("GET", "/v1/places/p1/thumbnail", "reader"),
 ]
 LOWER = {"reader": [], "operator": ["reader"], "admin": ["reader", "operator"]}
 

@@ -1,0 +1,148 @@
+"""The operator console in a real browser (Debian chromium + playwright) against a live server."""
+
+from __future__ import annotations
+
+import re
+
+import httpx
+import pytest
+from console_testdata import RUN_FRAMES, RUN_NAME, SEED_FRAMES, SEED_SECTION, sign_in
+from playwright.sync_api import expect
+from service_testdata import auth
+
+PAGES = [
+    ("/", "#signin-form"),
+    ("/docs", ".swagger-ui .info .title"),
+    ("/redoc", "img[alt='redocly logo']"),  # the footer image ReDoc would take from its CDN
+]
+
+
+@pytest.mark.parametrize(("path", "ready"), PAGES)
+def test_page_renders_offline_without_console_errors(page, path, ready):
+    page.goto(path)
+    expect(page.locator(ready).first).to_be_visible()
+    page.wait_for_load_state("networkidle")
+    assert page.watch.foreign == [], f"{path} asked another host: {page.watch.foreign}"
+    assert page.watch.errors == [], f"{path} logged console errors: {page.watch.errors}"
+
+
+def test_wrong_key_gets_a_clear_message_and_nothing_else(page):
+    sign_in(page, None, key="not-a-key-of-this-service")
+    message = page.locator("#signin-error")
+    expect(message).to_be_visible()
+    expect(message).to_contain_text("refused")
+    expect(message).to_contain_text("401")
+    expect(page.locator("#app")).to_be_hidden()
+    expect(page.locator("#role-badge")).to_be_hidden()
+    assert page.evaluate("sessionStorage.length") == 0
+
+
+def test_reader_sees_sections_and_map_but_no_write_controls(page):
+    sign_in(page, "reader")
+    expect(page.locator("#role-badge")).to_have_text("role: reader")
+    section = page.locator(f"#sections-list li[data-section='{SEED_SECTION}']")
+    expect(section).to_contain_text(str(SEED_FRAMES))
+    expect(page.locator("#map")).to_have_attribute("data-places", str(SEED_FRAMES))
+    for control in ("#enrol-panel", "#delete-section", "#enrol-folder", "#enrol-files"):
+        expect(page.locator(control)).to_be_hidden()
+    assert page.evaluate("sessionStorage.getItem('prfusion.apiKey')") is not None
+
+    # Clicking a place on the canvas shows its record and its thumbnail, still without a delete button.
+    spot = page.evaluate("prfusionConsole.map.cssPositionOf('seed-2')")
+    page.locator("#map").click(position=spot)
+    expect(page.locator("#place-record dd[data-key='place_id']")).to_have_text("seed-2")
+    thumb = page.locator("#place-thumb")
+    expect(thumb).to_be_visible()
+    page.wait_for_function("document.getElementById('place-thumb').naturalWidth > 0")
+    expect(page.locator("#delete-place")).to_be_hidden()
+    expect(page.locator("#health dd[data-key='places']")).to_have_text(re.compile(r"\d+"))
+
+
+def test_operator_enrols_a_folder_queries_and_deletes(page, live, synthtown_run):
+    sign_in(page, "operator")
+    expect(page.locator("#role-badge")).to_have_text("role: operator")
+    expect(page.locator("#enrol-panel")).to_be_visible()
+
+    page.set_input_files("#enrol-folder", str(synthtown_run))
+    expect(page.locator("#enrol-summary")).to_contain_text(f"{RUN_FRAMES} frames")
+    expect(page.locator("#enrol-section")).to_have_value(RUN_NAME)
+    page.click("#enrol-submit")
+    expect(page.locator("#enrol-status")).to_contain_text(f"Enrolled {RUN_FRAMES} of {RUN_FRAMES} frames")
+    expect(page.locator("#enrol-errors li")).to_have_count(0)
+    expect(page.locator(f"#sections-list li[data-section='{RUN_NAME}'] .count")).to_have_text(str(RUN_FRAMES))
+    expect(page.locator("#map")).to_have_attribute("data-places", str(RUN_FRAMES))
+
+    # Query with frame 3 of the run: it comes first at distance ~0, with its thumbnail beside the query's.
+    page.set_input_files("#query-image", str(synthtown_run / "images" / "000003.png"))
+    page.set_input_files("#query-points", str(synthtown_run / "points" / "000003.bin"))
+    page.click("#query-submit")
+    first = page.locator("#query-results figure.match").first
+    expect(first).to_have_attribute("data-rank", "1")
+    target = f"{RUN_NAME}-000003"
+    expect(first).to_have_attribute("data-place-id", target)
+    distance = float(re.search(r"d=([0-9.eE+-]+)", first.inner_text()).group(1))
+    assert distance < 1e-3
+    expect(page.locator("#query-timing")).to_contain_text("server time")
+    page.wait_for_function(
+        "[...document.querySelectorAll('#query-results img')].every(i => i.naturalWidth > 0)"
+    )
+    expect(page.locator("#map")).not_to_have_attribute("data-hits", "0")
+
+    # Delete it: the confirmation names it; afterwards it is gone from the map and from the API.
+    first.click()
+    expect(page.locator("#place-record dd[data-key='place_id']")).to_have_text(target)
+    page.click("#delete-place")
+    expect(page.locator("#confirm-text")).to_contain_text(target)
+    page.click("#confirm-ok")
+    expect(page.locator("#map")).to_have_attribute("data-places", str(RUN_FRAMES - 1))
+    listed = httpx.get(
+        f"{live.url}/v1/places", params={"section": RUN_NAME}, headers=auth("reader"), timeout=10
+    ).json()["places"]
+    assert len(listed) == RUN_FRAMES - 1 and target not in {p["place_id"] for p in listed}
+    gone = httpx.get(f"{live.url}/v1/places/{target}/thumbnail", headers=auth("reader"), timeout=10)
+    assert gone.status_code == 404
+
+
+def test_refused_frames_are_listed_with_the_server_detail(page, live, tmp_path, synthtown_run):
+    """Loose files with typed positions; one scan is too small: the rest is enrolled, it is listed."""
+    small = tmp_path / "000001.bin"
+    small.write_bytes((synthtown_run / "points" / "000001.bin").read_bytes()[: 16 * 10])  # 10 points
+    files = [
+        str(synthtown_run / "images" / "000000.png"),
+        str(synthtown_run / "points" / "000000.bin"),
+        str(synthtown_run / "images" / "000001.png"),
+        str(small),
+    ]
+    sign_in(page, "operator")
+    page.set_input_files("#enrol-files", files)
+    page.fill("#enrol-section", "typed")
+    expect(page.locator("#enrol-positions tbody tr")).to_have_count(2)
+    page.click("#enrol-submit")
+    expect(page.locator("#enrol-status")).to_contain_text("need a position")
+    for row, (x, y) in zip(page.locator("#enrol-positions tbody tr").all(), [(1, 2), (3, 4)], strict=True):
+        row.locator("input[name=x]").fill(str(x))
+        row.locator("input[name=y]").fill(str(y))
+    page.click("#enrol-submit")
+    expect(page.locator("#enrol-status")).to_contain_text("Enrolled 1 of 2 frames")
+    expect(page.locator("#enrol-status")).to_contain_text("1 frames were refused")
+    error = page.locator("#enrol-errors li")
+    expect(error).to_have_count(1)
+    expect(error).to_contain_text("000001")
+    expect(error).to_contain_text("422")
+    placed = httpx.get(f"{live.url}/v1/places/typed-000000", headers=auth("reader"), timeout=10).json()
+    assert (placed["x"], placed["y"]) == (1.0, 2.0)
+    assert (
+        httpx.get(f"{live.url}/v1/places/typed-000001", headers=auth("reader"), timeout=10).status_code == 404
+    )
+
+
+def test_operator_deletes_a_section_after_a_confirmation_naming_it(page, live):
+    sign_in(page, "operator")
+    page.locator("#sections-list li[data-section='typed']").click()
+    expect(page.locator("#map-title")).to_have_text("Map: typed")
+    page.click("#delete-section")
+    expect(page.locator("#confirm-text")).to_contain_text("typed")
+    page.click("#confirm-ok")
+    expect(page.locator("#sections-list li[data-section='typed']")).to_have_count(0)
+    sections = httpx.get(f"{live.url}/v1/sections", headers=auth("reader"), timeout=10).json()["sections"]
+    assert "typed" not in {s["section"] for s in sections}
