@@ -415,6 +415,7 @@ async function runQuery(event) {
   if (top && top.section !== state.section) await selectSection(top.section);
   map.setHits(state.hits);
   showMatches(image, answer.results);
+  refreshHealth();
 }
 
 function showMatches(image, results) {
@@ -761,6 +762,8 @@ class PlaceMap {
     this.ctx = canvas.getContext("2d");
     this.onPick = onPick;
     this.places = [];
+    this.xs = new Float64Array(0);
+    this.ys = new Float64Array(0);
     this.hits = [];
     this.selected = null;
     this.cx = 0;
@@ -934,11 +937,18 @@ class PlaceMap {
     ctx.fillStyle = "#3b6ea5";
     const w = canvas.width;
     const h = canvas.height;
-    for (let i = 0; i < this.places.length; i++) {
-      const [sx, sy] = this.toScreen(this.xs[i], this.ys[i]);
-      if (sx < -size || sy < -size || sx > w + size || sy > h + size) continue;
-      ctx.fillRect(sx - half, sy - half, size, size);
+    // inlined toScreen: no allocation per place, so tens of thousands redraw within a frame
+    const { xs, ys, scale, cx, cy } = this;
+    const ox = w / 2 - half;
+    const oy = h / 2 - half;
+    ctx.beginPath();
+    for (let i = 0; i < xs.length; i++) {
+      const sx = (xs[i] - cx) * scale + ox;
+      const sy = oy - (ys[i] - cy) * scale;
+      if (sx < -size || sy < -size || sx > w || sy > h) continue;
+      ctx.rect(sx, sy, size, size);
     }
+    ctx.fill();
     ctx.font = `${Math.round(11 * dpr)}px system-ui, sans-serif`;
     ctx.textAlign = "center";
     ctx.textBaseline = "middle";

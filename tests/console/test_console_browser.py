@@ -58,6 +58,26 @@ def test_reader_sees_sections_and_map_but_no_write_controls(page):
     expect(page.locator("#health dd[data-key='places']")).to_have_text(re.compile(r"\d+"))
 
 
+def test_query_with_the_image_alone_shows_the_servers_answer(page, live, synthtown_run):
+    """One-sensor queries are the model's business: the page sends what it has and shows the answer."""
+    image = synthtown_run / "images" / "000002.png"
+    direct = httpx.post(
+        f"{live.url}/v1/query",
+        files={"image": (image.name, image.read_bytes(), "image/png")},
+        headers=auth("reader"),
+        timeout=60,
+    )
+    sign_in(page, "reader")
+    page.set_input_files("#query-image", str(image))
+    page.click("#query-submit")
+    if direct.status_code == 200:
+        expect(page.locator("#query-results figure.match")).to_have_count(len(direct.json()["results"]))
+    else:
+        error = page.locator("#query-error")
+        expect(error).to_contain_text(str(direct.status_code))
+        expect(error).to_contain_text(direct.json()["detail"][:60])
+
+
 def test_operator_enrols_a_folder_queries_and_deletes(page, live, synthtown_run):
     sign_in(page, "operator")
     expect(page.locator("#role-badge")).to_have_text("role: operator")
