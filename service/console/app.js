@@ -699,13 +699,14 @@ async function runEnrol(event) {
   progress.value = 0;
   progress.hidden = false;
   $("enrol-submit").disabled = true;
+  const replace = $("enrol-replace").checked ? "?replace=true" : "";
   const counts = { created: 0, unchanged: 0, replaced: 0 };
   let failed = 0;
   let stopped = null;
   for (const part of chunk(frames)) {
     status.textContent = `Enrolling ${progress.value + 1}–${progress.value + part.length} of ${frames.length}…`;
     try {
-      const answer = await api("/v1/places/batch", { method: "POST", body: frameForm(part) });
+      const answer = await api(`/v1/places/batch${replace}`, { method: "POST", body: frameForm(part) });
       for (const p of answer.places) counts[p.status] = (counts[p.status] ?? 0) + 1;
     } catch (err) {
       if (err.status !== 422 && err.status !== 409) {
@@ -719,7 +720,7 @@ async function runEnrol(event) {
           one.append("image", frame.image, frame.image.name);
           one.append("points", frame.points, frame.points.name);
           one.append("meta", JSON.stringify(frame.meta));
-          const answer = await api("/v1/places", { method: "POST", body: one });
+          const answer = await api(`/v1/places${replace}`, { method: "POST", body: one });
           counts[answer.status] = (counts[answer.status] ?? 0) + 1;
         } catch (oneErr) {
           if (oneErr.status !== 422 && oneErr.status !== 409) {
