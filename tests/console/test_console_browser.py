@@ -58,6 +58,37 @@ def test_reader_sees_sections_and_map_but_no_write_controls(page):
     expect(page.locator("#health dd[data-key='places']")).to_have_text(re.compile(r"\d+"))
 
 
+def test_map_zooms_at_the_cursor_pans_by_drag_and_fits_again(page):
+    sign_in(page, "reader")
+    expect(page.locator("#map")).to_have_attribute("data-places", str(SEED_FRAMES))
+    page.click("#map-fit")  # the canvas has its size now: a known view to start from
+    position = "prfusionConsole.map.cssPositionOf('seed-3')"
+    fitted = page.evaluate(position)
+    box = page.locator("#map").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    centre = (cx - box["x"], cy - box["y"])
+
+    def from_centre(p: dict) -> float:
+        return ((p["x"] - centre[0]) ** 2 + (p["y"] - centre[1]) ** 2) ** 0.5
+
+    page.mouse.move(cx, cy)
+    page.mouse.wheel(0, -300)  # zoom in around the cursor: places move away from it
+    page.wait_for_function(f"Math.abs({position}.x - {fitted['x']}) > 1")
+    zoomed = page.evaluate(position)
+    assert from_centre(zoomed) > 1.3 * from_centre(fitted)
+
+    page.mouse.down()
+    page.mouse.move(cx + 60, cy + 40, steps=5)
+    page.mouse.up()
+    dragged = page.evaluate(position)
+    assert abs(dragged["x"] - zoomed["x"] - 60) < 2 and abs(dragged["y"] - zoomed["y"] - 40) < 2
+
+    page.click("#map-fit")
+    refitted = page.evaluate(position)
+    assert abs(refitted["x"] - fitted["x"]) < 1 and abs(refitted["y"] - fitted["y"]) < 1
+    assert page.watch.errors == []
+
+
 def test_query_with_the_image_alone_shows_the_servers_answer(page, live, synthtown_run):
     """One-sensor queries are the model's business: the page sends what it has and shows the answer."""
     image = synthtown_run / "images" / "000002.png"
