@@ -92,8 +92,10 @@ def synthtown_run(tmp_path_factory) -> Path:
     return run
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator:
+    """Module scope, not session: while playwright's sync API is started, its event loop counts as
+    running in this thread, and asyncio.run() in any later test would fail."""
     if not CHROMIUM.exists():
         pytest.fail(f"{CHROMIUM} is missing: run `bash scripts/system-deps.sh` (apt-get install chromium)")
     from playwright.sync_api import sync_playwright
