@@ -512,7 +512,9 @@ function collectRuns(files) {
     else if (IMAGE_EXT.has(ext)) run(dir).images.set(stem, file);
     else if (POINTS_EXT.has(ext)) run(dir).points.set(stem, file);
   }
-  return [...runs.values()].filter((r) => [...r.images.keys()].some((s) => r.points.has(s)));
+  return [...runs.values()]
+    .filter((r) => [...r.images.keys()].some((s) => r.points.has(s)))
+    .sort((a, b) => a.key.localeCompare(b.key));
 }
 
 async function readPoses(file) {

@@ -187,6 +187,40 @@ def test_refused_frames_are_listed_with_the_server_detail(page, live, tmp_path, 
     )
 
 
+def test_a_dataset_folder_offers_its_runs(page, live, tmp_path, synthtown_run):
+    """A SynthTown dataset folder (manifest + several runs): the operator picks the run to enrol."""
+    dataset = tmp_path / "town-dataset"
+    for run, frames in (("db_sun", [0, 1]), ("q_rain", [4, 5, 6])):
+        for sub in ("images", "points"):
+            (dataset / run / sub).mkdir(parents=True)
+        rows = ["frame,x,y,z,yaw,timestamp"]
+        for i in frames:
+            for sub, ext in (("images", "png"), ("points", "bin")):
+                name = f"{i:06d}.{ext}"
+                (dataset / run / sub / name).write_bytes((synthtown_run / sub / name).read_bytes())
+            rows.append(f"{i},{i * 3.0},{i * -2.0},0,0,{i}")
+        (dataset / run / "poses.csv").write_text("\n".join(rows) + "\n")
+    (dataset / "manifest.json").write_text('{"runs": []}')
+    sign_in(page, "operator")
+    page.set_input_files("#enrol-folder", str(dataset))
+    expect(page.locator("#enrol-run-label")).to_be_visible()
+    expect(page.locator("#enrol-run option")).to_have_count(2)
+    expect(page.locator("#enrol-run option").nth(1)).to_have_text(re.compile(r"q_rain: 3 pairs$"))
+    page.select_option("#enrol-run", index=1)
+    page.fill("#enrol-section", "rain-run")
+    expect(page.locator("#enrol-summary")).to_contain_text("3 frames")
+    page.click("#enrol-submit")
+    expect(page.locator("#enrol-status")).to_contain_text("Enrolled 3 of 3 frames into section rain-run")
+    places = httpx.get(
+        f"{live.url}/v1/places", params={"section": "rain-run"}, headers=auth("reader"), timeout=10
+    ).json()["places"]
+    assert sorted((p["place_id"], p["x"], p["y"]) for p in places) == [
+        ("rain-run-000004", 12.0, -8.0),
+        ("rain-run-000005", 15.0, -10.0),
+        ("rain-run-000006", 18.0, -12.0),
+    ]
+
+
 def test_operator_deletes_a_section_after_a_confirmation_naming_it(page, live):
     sign_in(page, "operator")
     page.locator("#sections-list li[data-section='typed']").click()
