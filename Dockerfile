@@ -10,9 +10,12 @@ COPY requirements.lock pyproject.toml README.md ./
 # torch==2.13.0 from the CPU wheel index: the default index would pull a multi-GB CUDA build.
 RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu -r requirements.lock
 COPY prfusion_cli.py ./
+COPY sensordata ./sensordata
 COPY model ./model
 COPY index ./index
 COPY service ./service
+COPY client ./client
+COPY tools ./tools
 COPY synth ./synth
 COPY evaluation ./evaluation
 RUN pip install --no-cache-dir --no-deps -e . \

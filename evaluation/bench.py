@@ -12,15 +12,18 @@ import contextlib
 import importlib
 import io
 import json
+import logging
 import shlex
 import sys
 from datetime import UTC, datetime
 from pathlib import Path
 
+log = logging.getLogger("prfusion.evaluation")
+
 TARGETS = {
     "model": "model.bench",
     "index": "index.bench",
-    "http": "service.bench",
+    "http": "tools.http_bench",
     "report": "evaluation.bench_report",
 }
 RECORD_DIR = Path(__file__).resolve().parent.parent / "docs" / "bench"
@@ -64,5 +67,5 @@ def main(args: argparse.Namespace) -> int:
     path = RECORD_DIR / f"{args.target}.jsonl"
     with path.open("a") as fh:
         fh.writelines(json.dumps(value) + "\n" for value in values)
-    print(f"recorded {len(values)} JSON object(s) to {path}", file=sys.stderr)
+    log.info("recorded %d JSON object(s) to %s", len(values), path)
     return code

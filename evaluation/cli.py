@@ -9,8 +9,8 @@ from pathlib import Path
 
 import httpx
 
+from client import APIError
 from evaluation.harness import EXTRINSIC_GRID, NOISE_ALPHAS, EvalOptions, run_evaluation
-from service.client import APIError
 
 
 def _floats(text: str) -> tuple[float, ...]:

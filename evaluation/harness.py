@@ -1,6 +1,6 @@
 """The HTTP evaluation harness: enroll a dataset's database run(s), query every query run, keep the raw
 answers, and hand them to `evaluation.report`. It talks to the service only through API v1
-(`service.client.PRFusionClient`), as an outside evaluation would.
+(`client.PRFusionClient`), as an outside evaluation would.
 
 Resumable: places the server already holds for the section are not enrolled again, and answers of
 finished query batches are appended to ``OUT/queries.partial.jsonl`` and reused by a re-run. The file
@@ -11,11 +11,11 @@ left by a run against a different model, are discarded, never mixed in.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import platform
 import re
-import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -25,11 +25,13 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from evaluation.metrics import one_percent_n
-from model.geometry import Calibration, perturb_calibration
-from service.client import FramePayload, PRFusionClient, frame_payload
-from synth.frame import Dataset, Run
-from synth.readers.synthtown import read_synthtown
+from client import FramePayload, PRFusionClient, frame_payload
+from model.recall import one_percent_n
+from sensordata.frame import Dataset, Run
+from sensordata.geometry import Calibration, perturb_calibration
+from sensordata.registry import open_dataset
+
+log = logging.getLogger("prfusion.evaluation")
 
 MAX_BATCH = 64
 MAX_BATCH_BYTES = 24 * 2**20  # below the service's default 32 MiB body limit
@@ -61,36 +63,6 @@ class EvalOptions:
     progress: bool = True
     command: str = ""
     transport: Any = field(default=None, repr=False)  # an httpx transport, for tests
-
-
-def open_dataset(path: str | Path) -> Dataset:
-    """A dataset directory in any layout we read (SynthTown, KITTI odometry, Oxford benchmark, Boreas).
-
-    Suggested as the project-wide `read_dataset(path)`: detection is by the layout's marker files.
-    """
-    path = Path(path)
-    if (path / "manifest.json").is_file():
-        return read_synthtown(path)
-    if path.parent.name == "sequences" and (path / "calib.txt").is_file():
-        from synth.readers.kitti import read_kitti
-
-        return read_kitti(path.parent.parent, path.name)
-    if (path / "sequences").is_dir():
-        from synth.readers.kitti import read_kitti
-
-        return read_kitti(path)
-    if (path / "oxford").is_dir() or path.name == "oxford":
-        from synth.readers.oxford import read_oxford
-
-        return read_oxford(path)
-    if path.is_dir() and any((p / "lidar").is_dir() and (p / "applanix").is_dir() for p in path.iterdir()):
-        from synth.readers.boreas import read_boreas
-
-        return read_boreas(path)
-    raise FileNotFoundError(
-        f"{path}: not a dataset we can read: expected a SynthTown manifest.json, a KITTI sequences/ folder, "
-        "an Oxford benchmark oxford/ folder or Boreas sequence folders (lidar/, applanix/)"
-    )
 
 
 def safe_name(text: str, pattern: str = r"[^A-Za-z0-9._-]", limit: int = 128) -> str:
@@ -366,10 +338,10 @@ def run_evaluation(options: EvalOptions) -> dict[str, Any]:
         key = {"checkpoint_sha256": info.get("checkpoint_sha256"), "section": section, "k": options.k}
         cache = QueryCache(out / CACHE_NAME, key)
         if cache.discarded:  # always said: a surprise otherwise
-            print(
-                f"{out / CACHE_NAME}: discarded {cache.discarded} cached answers of another "
-                f"checkpoint/section/k; querying afresh",
-                file=sys.stderr,
+            log.warning(
+                "%s: discarded %d cached answers of another checkpoint/section/k; querying afresh",
+                out / CACHE_NAME,
+                cache.discarded,
             )
         rig_id = register_rig(client, safe_name(f"{section}-rig"), dataset.calib)
         enrollment = enroll_database(

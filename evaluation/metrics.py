@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from model.recall import one_percent_n, recall_curve
+
 POSITIVE_THRESHOLD_M = 25.0
 NO_RESULT = -1
 
@@ -43,11 +45,6 @@ def _retrieved(retrieved: np.ndarray, n_queries: int, n_database: int) -> np.nda
     if retrieved.size and (retrieved.max() >= n_database or retrieved.min() < NO_RESULT):
         raise ValueError(f"retrieved indices must be in [0, {n_database}) or {NO_RESULT} for no result")
     return retrieved
-
-
-def one_percent_n(database_size: int) -> int:
-    """N of Recall@1%: max(round(|db| / 100), 1) (Python round, half to even, as PointNetVLAD)."""
-    return max(round(float(database_size) / 100.0), 1)
 
 
 def rank_by_distance(distances: np.ndarray, indices: np.ndarray) -> np.ndarray:
@@ -121,16 +118,11 @@ def evaluate_run(
             f"Recall@1% of a {len(database_xy)}-frame database needs the top {n_top} results; "
             f"only {k} were retrieved (query with k ≥ {n_top})"
         )
-    found_by = np.cumsum(hits, axis=1) > 0  # Q×K: a true positive within the top n
     any_hit = hits.any(axis=1)
     first = np.where(any_hit, hits.argmax(axis=1) + 1, 0)
     evaluated = int(evaluable.sum())
-    if evaluated:
-        recall = 100.0 * found_by[evaluable].mean(axis=0)
-        one_percent = 100.0 * float(found_by[evaluable, n_top - 1].mean())
-    else:
-        recall = np.full(k, np.nan)
-        one_percent = float("nan")
+    recall = recall_curve(hits, evaluable)
+    one_percent = float(recall[n_top - 1])
     return RunRecall(
         recall=recall,
         recall_one_percent=one_percent,

@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
-import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +39,8 @@ import numpy as np
 
 from evaluation.plots import plot_misses
 from evaluation.report import QueryKey, top1_hits
+
+log = logging.getLogger("prfusion.evaluation")
 
 
 def report_hits(report: Mapping[str, Any]) -> dict[QueryKey, bool]:
@@ -192,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error("several --hits-dir pool seeds: give no LABEL=REPORT.json beside them")
         labels = set.intersection(*(set(f) for f in folders))
         if dropped := set.union(*(set(f) for f in folders)) - labels:
-            print(f"left out (not in every --hits-dir): {', '.join(sorted(dropped))}", file=sys.stderr)
+            log.warning("left out (not in every --hits-dir): %s", ", ".join(sorted(dropped)))
         hits = {label: {k: v for f in folders for k, v in f[label].items()} for label in sorted(labels)}
         if args.plot:
             misses = {
@@ -204,7 +206,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             }
             queries = len(next(iter(folders[0].values())))
             plot_misses(misses, queries, args.plot)
-            print(f"wrote {args.plot}", file=sys.stderr)
+            log.info("wrote %s", args.plot)
     if not hits:
         parser.error("nothing to compare: give LABEL=REPORT.json... or --hits-dir")
     if args.reference not in hits:
@@ -223,4 +225,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # as `prfusion` configures it
     raise SystemExit(main())

@@ -12,6 +12,7 @@ from the file (`recompute_ar1` does that):
 from __future__ import annotations
 
 import json
+import logging
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -294,4 +295,5 @@ def compare_main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # as `prfusion` configures it
     raise SystemExit(compare_main())

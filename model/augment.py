@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.geometry import Calibration, rotation_about_axis
+from sensordata.geometry import Calibration, rotation_about_axis
 
 
 def augment_image(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:

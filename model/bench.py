@@ -40,9 +40,9 @@ def synthetic_frames(n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray
 
 
 def dataset_frames(directory: Path, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
-    from synth.readers.synthtown import read_synthtown
+    from sensordata.registry import open_dataset
 
-    run = read_synthtown(directory).database_runs[0]
+    run = open_dataset(directory).database_runs[0]
     return [(run[i].image, run[i].points) for i in range(min(n, len(run)))]
 
 
@@ -57,7 +57,7 @@ def _measure(variant: str, frames, threads: int, repeats: int, queue) -> None:
     from model.checkpoint import build_model, file_sha256, save_checkpoint  # noqa: F401
     from model.config import load_config
     from model.embedder import Embedder
-    from synth.rig import SYNTHTOWN_CALIBRATION
+    from sensordata.rigs import SYNTHTOWN_CALIBRATION
 
     config = load_config(variant)
     torch.manual_seed(0)
@@ -122,7 +122,9 @@ def cost_ratios(results: list[dict]) -> dict:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated variants")
-    parser.add_argument("--dataset", type=Path, help="SynthTown directory to take frames from")
+    parser.add_argument(
+        "--dataset", type=Path, help="dataset to take frames from (any layout `open_dataset` reads)"
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3, help="batches of 16 timed per variant")
 

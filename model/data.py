@@ -7,6 +7,7 @@ anchor has a positive and many negatives for batch-hard mining.
 
 from __future__ import annotations
 
+import logging
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -16,9 +17,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from model.geometry import Calibration
-from synth.frame import Dataset
-from synth.generate import GENERATOR_VERSION
+from sensordata.frame import Dataset
+from sensordata.geometry import Calibration
+from sensordata.synthtown_layout import GENERATOR_VERSION
+
+log = logging.getLogger("prfusion.model")
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_CACHE = REPO_ROOT / "var" / "cache" / "synthtown"
@@ -43,7 +46,7 @@ def ensure_town(seed: int, frames: int, cache_dir: Path = DEFAULT_CACHE) -> Path
         str(tmp),
     ]
     cmd += ["--frames", str(frames)]
-    print(f"rendering SynthTown seed {seed} ({frames} frames per run) into {out}", file=sys.stderr)
+    log.info("rendering SynthTown seed %d (%d frames per run) into %s", seed, frames, out)
     subprocess.run(cmd, check=True, cwd=REPO_ROOT)
     tmp.rename(out)
     return out

@@ -15,8 +15,8 @@ import torch
 from model.batch import collate
 from model.checkpoint import DEFAULT_CHECKPOINT, build_model, file_sha256, read_checkpoint
 from model.config import uses_calibration, uses_images, uses_points
-from model.geometry import Calibration
 from model.preprocess import FramePoints, PreparedFrame, PreprocessConfig, prepare_frame
+from sensordata.geometry import Calibration
 
 _BLANK_IMAGE = np.zeros((8, 8, 3), np.uint8)
 _NO_POINTS = np.zeros((0, 4), np.float32)

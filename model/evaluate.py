@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,8 +21,10 @@ from tqdm import tqdm
 from model.embedder import Embedder
 from model.network import block_columns
 from model.recall import one_percent_n, recall_at_n, top1_hits
-from synth.frame import CONDITIONS, Dataset
-from synth.readers.synthtown import read_synthtown
+from sensordata.frame import CONDITIONS, Dataset
+from sensordata.registry import open_dataset
+
+log = logging.getLogger("prfusion.model")
 
 
 def embed_run(embedder: Embedder, run, use_calib: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -202,7 +204,7 @@ def write_hits(out: Path, checkpoint: Path, embedder: Embedder, town: TownEmbedd
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m model.evaluate", description=__doc__)
     parser.add_argument(
-        "--dataset", type=Path, nargs="+", required=True, help="held-out SynthTown directories"
+        "--dataset", type=Path, nargs="+", required=True, help="held-out datasets (any `open_dataset` layout)"
     )
     parser.add_argument("--checkpoints", type=Path, nargs="+", required=True)
     parser.add_argument("--no-rig-too", action="store_true", help="also score LFM variants without a rig")
@@ -232,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--hits names files by checkpoint stem: give checkpoints with different file names")
     rows_by_town: dict[str, list[dict]] = {}
     for dataset_dir in args.dataset:
-        dataset = read_synthtown(dataset_dir)
+        dataset = open_dataset(dataset_dir)
         rows = []
         for path, embedder in zip(args.checkpoints, embedders, strict=True):
             for use_calib in (True, False) if args.no_rig_too and embedder.uses_calibration else (True,):
@@ -243,7 +245,7 @@ def main(argv: list[str] | None = None) -> int:
                 weight_sets = [w for w in args.block_weights if set(w) <= names and len(names) > 1]
                 for weights in [None, *weight_sets]:
                     rows.append(score(embedder, town, use_calib, args.blocks, weights))
-                    print(json.dumps(rows[-1]), file=sys.stderr)
+                    log.info("%s", json.dumps(rows[-1]))
         rows_by_town[dataset.name] = rows
         if len(args.dataset) > 1:
             print(f"\n{dataset.name}:")
@@ -264,11 +266,10 @@ def main(argv: list[str] | None = None) -> int:
             payload = {"datasets": [str(d) for d in args.dataset], "rows_by_town": rows_by_town}
         args.out.write_text(json.dumps(payload, indent=2) + "\n")
     n = sum(len(r) for r in rows_by_town.values())
-    print(
-        f"evaluated {n} rows on {len(rows_by_town)} town(s) in {time.time() - started:.0f} s", file=sys.stderr
-    )
+    log.info("evaluated %d rows on %d town(s) in %.0f s", n, len(rows_by_town), time.time() - started)
     return 0
 
 
 if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # as `prfusion` configures it
     raise SystemExit(main())

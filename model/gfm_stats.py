@@ -14,6 +14,7 @@ with and without the bias.
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ import torch.nn.functional as F
 
 from model.embedder import Embedder
 from model.fusion import GlobalFusion
-from synth.readers.synthtown import read_synthtown
+from sensordata.registry import open_dataset
 
 STATS = ("bias_2d", "bias_3d", "tokens_2d", "tokens_3d", "alike_2d", "alike_2d_with_bias")
 
@@ -79,13 +80,15 @@ def gfm_stats(embedder: Embedder, frames: list) -> dict[str, dict]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m model.gfm_stats", description=__doc__)
-    parser.add_argument("--dataset", type=Path, required=True, help="a SynthTown directory")
+    parser.add_argument(
+        "--dataset", type=Path, required=True, help="a dataset (any layout `open_dataset` reads)"
+    )
     parser.add_argument("--checkpoints", type=Path, nargs="+", required=True)
     parser.add_argument("--frames-per-run", type=int, default=20, help="frames taken from each run")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    dataset = read_synthtown(args.dataset)
+    dataset = open_dataset(args.dataset)
     print(
         "| checkpoint | GFM | gate 2D / 3D | bias 2D | bias 3D | F2D | F3D | 2D tokens alike | with bias |\n"
         "|---|---|---|---|---|---|---|---|---|"
@@ -113,4 +116,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # as `prfusion` configures it
     raise SystemExit(main())

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from model.geometry import Calibration, project_points
+from sensordata.geometry import Calibration, project_points
 
 
 @dataclass(frozen=True)

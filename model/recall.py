@@ -21,6 +21,16 @@ def _ranked_hits(
     return np.take_along_axis(place, ranked, axis=1) <= threshold_m, has_positive
 
 
+def recall_curve(hits: np.ndarray, evaluable: np.ndarray) -> np.ndarray:
+    """R@1..K (percent) from Q×K ranked true-positive flags, over the ``evaluable`` queries (those with a
+    database frame within the threshold; NaN when there are none). The one definition of the curve:
+    in-process (`recall_at_n`) and over HTTP (`evaluation.metrics.evaluate_run`)."""
+    if not evaluable.any():
+        return np.full(hits.shape[1], np.nan)
+    found_by = np.cumsum(hits, axis=1) > 0  # Q×K: a true positive within the top n
+    return 100.0 * found_by[evaluable].mean(axis=0)
+
+
 def recall_at_n(
     db_desc: np.ndarray,
     db_xy: np.ndarray,
@@ -32,12 +42,8 @@ def recall_at_n(
     """Recall@1..max_n (percent) over queries that have a database frame within ``threshold_m``,
     and how many such queries there were."""
     hit, has_positive = _ranked_hits(db_desc, db_xy, q_desc, q_xy, threshold_m, max_n)
-    if not has_positive.any():
-        return np.full(max_n, np.nan), 0
-    first_hit = np.where(hit.any(axis=1), hit.argmax(axis=1), max_n)
-    valid = first_hit[has_positive]
-    curve = np.array([(valid < k).mean() * 100.0 for k in range(1, max_n + 1)])
-    return curve, int(has_positive.sum())
+    hit = np.pad(hit, ((0, 0), (0, max_n - hit.shape[1])))  # a database smaller than max_n: no more hits
+    return recall_curve(hit, has_positive), int(has_positive.sum())
 
 
 def top1_hits(
@@ -50,5 +56,6 @@ def top1_hits(
 
 
 def one_percent_n(db_size: int) -> int:
-    """N for Recall@1%: max(round(|db| / 100), 1)."""
+    """N of Recall@1%: max(round(|db| / 100), 1) (Python round, half to even, as PointNetVLAD); the one
+    definition, which the HTTP evaluation (evaluation.metrics) uses too."""
     return max(round(db_size / 100), 1)

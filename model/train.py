@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import logging
 import math
 import subprocess
 import sys
@@ -28,12 +29,14 @@ from model.batch import collate
 from model.checkpoint import save_checkpoint
 from model.config import load_config, uses_calibration
 from model.data import REPO_ROOT, PairSampler, TownFrames, ensure_town
+from model.embedder import Embedder
 from model.losses import batch_hard_triplet_loss
 from model.network import PlaceNet, block_columns
 from model.preprocess import PreprocessConfig, prepare_frame
 from model.recall import recall_at_n
-from synth.readers.synthtown import read_synthtown
+from sensordata.registry import open_dataset
 
+log = logging.getLogger("prfusion.model")
 DAYLIGHT = ("sun", "overcast", "clouds")
 
 TRAIN_DEFAULTS = {
@@ -99,6 +102,9 @@ def resume_path(out: Path) -> Path:
     return REPO_ROOT / "var" / "train" / f"{out.stem}-{key}.resume.pt"
 
 
+DATA_PATHS = ("train_data", "val_data")  # datasets given by path instead of by SynthTown seed
+
+
 def training_settings(config: dict, args: argparse.Namespace) -> dict:
     settings = dict(TRAIN_DEFAULTS)
     settings.update(config.get("training", {}))
@@ -106,6 +112,10 @@ def training_settings(config: dict, args: argparse.Namespace) -> dict:
         value = getattr(args, key, None)
         if value is not None:
             settings[key] = value
+    if getattr(args, "train_data", None):
+        settings["train_data"] = [str(path) for path in args.train_data]
+    if getattr(args, "val_data", None):
+        settings["val_data"] = str(args.val_data)
     if getattr(args, "train_seeds", None):
         settings["train_seeds"] = [int(s) for s in args.train_seeds.split(",")]
     overlap = set(settings["train_seeds"]) & ({settings["val_seed"]} | set(settings["eval_seeds"]))
@@ -123,24 +133,11 @@ def make_batch(town: TownFrames, idx: np.ndarray, pre: PreprocessConfig, calibra
     return collate(frames), torch.from_numpy(town.xy[idx])
 
 
-@torch.inference_mode()
-def embed_town(model: PlaceNet, town: TownFrames, calibrated: bool, batch_size: int = 16) -> np.ndarray:
-    model.eval()
-    pre = model.preprocess_config
-    calib = town.calib if calibrated else None
-    out = []
-    for start in range(0, len(town), batch_size):
-        frames = [
-            prepare_frame(town.images[i], town.points[i], calib, pre)
-            for i in range(start, min(start + batch_size, len(town)))
-        ]
-        out.append(model(collate(frames)).numpy())
-    return np.concatenate(out)
-
-
 def town_recall(model: PlaceNet, town: TownFrames, calibrated: bool) -> dict:
-    """R@1 per query run against the database run (25 m), and their mean (AR@1)."""
-    desc = embed_town(model, town, calibrated)
+    """R@1 per query run against the database run (25 m), and their mean (AR@1). The frames are embedded
+    the way the service and `model.evaluate` embed them (`Embedder`, which puts the model in eval mode)."""
+    embedder = Embedder(model, model.config, checkpoint_sha256="in-training")
+    desc = embedder.embed(town.images, town.points, [town.calib if calibrated else None] * len(town))
     db = next(r for r, role in enumerate(town.run_roles) if role == "database")
     db_idx = town.frames_of_run(db)
     per_run = {}
@@ -167,7 +164,19 @@ def block_losses(descriptors: torch.Tensor, xy: torch.Tensor, blocks: list[slice
 
 
 def load_town(seed: int, frames: int) -> TownFrames:
-    return TownFrames.load(read_synthtown(ensure_town(seed, frames)))
+    return TownFrames.load(open_dataset(ensure_town(seed, frames)))
+
+
+def load_towns(settings: dict) -> tuple[list[TownFrames], TownFrames]:
+    """The training towns and the validation town: the datasets given by path (any layout
+    `open_dataset` reads) where given, else the SynthTown towns of the seeds, rendered on first use."""
+    if settings.get("train_data"):
+        towns = [TownFrames.load(open_dataset(path)) for path in settings["train_data"]]
+    else:
+        towns = [load_town(seed, settings["frames"]) for seed in settings["train_seeds"]]
+    if settings.get("val_data"):
+        return towns, TownFrames.load(open_dataset(settings["val_data"]))
+    return towns, load_town(settings["val_seed"], settings["val_frames"])
 
 
 def parameter_groups(model: PlaceNet, settings: dict) -> list[dict]:
@@ -202,16 +211,15 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
         history, start_epoch, wall_before = state["history"], state["epoch"] + 1, state["wall_s"]
-        print(f"resuming {out} after epoch {start_epoch}", file=sys.stderr)
+        log.info("resuming %s after epoch %d", out, start_epoch)
 
-    towns = [load_town(seed, settings["frames"]) for seed in settings["train_seeds"]]
+    towns, val_town = load_towns(settings)
     samplers = [PairSampler(t, settings["positive_m"], settings["negative_m"]) for t in towns]
     daylight_samplers = (
         [PairSampler(t, settings["positive_m"], settings["negative_m"], DAYLIGHT) for t in towns]
         if settings["daylight_epochs"]
         else samplers
     )
-    val_town = load_town(settings["val_seed"], settings["val_frames"])
     calibrated = uses_calibration(config)
     modality_blocks = [cols for name, cols in block_columns(config).items() if name in ("2d", "3d")]
     pre = model.preprocess_config
@@ -254,16 +262,15 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
                 "wall_s": round(wall, 1),
             }
         )
-        print(
-            f"epoch {epoch + 1}: loss {np.mean(losses):.4f}  val AR@1 {val['ar1']:.1f}  {val['r1']}",
-            file=sys.stderr,
-        )
+        log.info("epoch %d: loss %.4f  val AR@1 %.1f  %s", epoch + 1, np.mean(losses), val["ar1"], val["r1"])
         meta = {
             "trained": True,
             "command": command,
             "git_revision": git_revision(),
             "data": {
-                k: settings[k] for k in ("train_seeds", "val_seed", "eval_seeds", "frames", "val_frames")
+                k: settings[k]
+                for k in ("train_seeds", "val_seed", "eval_seeds", "frames", "val_frames", *DATA_PATHS)
+                if k in settings
             },
             "settings": settings,
             "epochs_done": epoch + 1,
@@ -303,6 +310,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, help="database frames per training town")
     parser.add_argument("--train-seeds", dest="train_seeds", help="comma-separated SynthTown seeds")
     parser.add_argument("--val-seed", dest="val_seed", type=int)
+    parser.add_argument(
+        "--train-data",
+        dest="train_data",
+        type=Path,
+        nargs="+",
+        help="training datasets by path, any layout `open_dataset` reads (instead of --train-seeds)",
+    )
+    parser.add_argument(
+        "--val-data", dest="val_data", type=Path, help="validation dataset by path (instead of --val-seed)"
+    )
     parser.add_argument(
         "--val-frames", dest="val_frames", type=int, help="database frames of the validation town"
     )

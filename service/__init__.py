@@ -1,5 +1,7 @@
-"""The HTTP service of API v1 (DESIGN section 5): FastAPI app, routes, auth, decoding, metrics, client.
+"""The HTTP service of API v1 (DESIGN section 5), the runtime only: FastAPI app, routes, auth,
+decoding, inference workers, metrics.
 
-Entry points: ``service.app.create_app(settings)``, ``prfusion serve`` (``service.cli``), the client
-``service.client.PRFusionClient`` and ``prfusion bench http`` (``service.bench``).
+Entry points: ``service.app.create_app(settings)`` and ``service.cli.serve(settings)`` (behind
+``prfusion serve``). The client is the top-level package ``client``; the benchmark, soak and demo
+are in ``tools``.
 """

@@ -1,12 +1,18 @@
-"""`prfusion serve`: run the HTTP service on uvicorn (flags override ``PRFUSION_*`` variables)."""
+"""The service's runtime entry: settings from flags + ``PRFUSION_*`` variables, then uvicorn.
+
+`prfusion serve` is `tools.serve`, which adds ``--demo`` (a rendered SynthTown map) on top of this.
+"""
 
 from __future__ import annotations
 
 import argparse
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
+from sensordata.rigs import read_calibration
 from service.settings import Settings, is_loopback_host
 
 log = logging.getLogger("prfusion.service")
@@ -18,12 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-dir", type=Path, help="place store directory (default ./var)")
     parser.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped prfusion++)")
     parser.add_argument("--keys-file", type=Path, help="API keys file: role:TOKEN per line")
+    parser.add_argument("--rig", type=Path, help="default rig, a calib.json file (default: SynthTown's)")
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
-    parser.add_argument(
-        "--demo",
-        action="store_true",
-        help="dev mode of `make serve`: keys in <data-dir>/keys, a demo map section, a curl example",
-    )
 
 
 def settings_from_args(args: argparse.Namespace) -> Settings:
@@ -33,8 +35,9 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         "data_dir": args.data_dir,
         "checkpoint": args.checkpoint,
         "keys_file": args.keys_file,
+        "rig": getattr(args, "rig", None),
         "log_level": args.log_level,
-        "demo": True if args.demo else None,
+        "demo": True if getattr(args, "demo", False) else None,
     }
     return Settings(**{name: value for name, value in flags.items() if value is not None})
 
@@ -45,19 +48,14 @@ def main(args: argparse.Namespace) -> int:
     except ValueError as err:
         print(f"prfusion serve: invalid settings: {err}", file=sys.stderr)
         return 2
+    return serve(settings)
 
-    on_ready = None
-    if settings.demo:
-        from service.demo import banner, enroll_demo_section, ensure_dev_keys
 
-        keys_path = settings.keys_file or settings.data_dir / "keys"
-        tokens, created = ensure_dev_keys(keys_path)
-        settings = settings.model_copy(update={"keys_file": keys_path})
-        print(banner(tokens, keys_path, created, settings.host, settings.port), flush=True)
-        on_ready = enroll_demo_section
-
+def serve(settings: Settings, on_ready: Callable[[Any], Any] | None = None) -> int:
+    """Check the keys and the rig file, then run uvicorn until stopped; 2 when the settings are unusable."""
     try:
         keys = settings.key_table()
+        read_calibration(settings.rig)
     except ValueError as err:
         print(f"prfusion serve: {err}", file=sys.stderr)
         return 2

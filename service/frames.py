@@ -16,10 +16,9 @@ import numpy as np
 from fastapi import UploadFile
 from pydantic import BaseModel, ValidationError
 
-from model.geometry import Calibration, project_points
+from sensordata.geometry import Calibration, project_points
 from service.decode import DecodedFrame, Limits, decode_frame
 from service.problems import Problem
-from synth.rig import SYNTHTOWN_CALIBRATION
 
 M = TypeVar("M", bound=BaseModel)
 DEFAULT_RIG_ID = "default"
@@ -94,11 +93,9 @@ class RigChoice:
 
 
 def rig_calibration(rig_id: str | None, stored: dict | None) -> Calibration:
-    """The calibration of ``rig_id``: a stored rig, else the SynthTown default for "default"/None."""
+    """The calibration of ``rig_id`` from what `ServiceState.rig` found (the default rig included)."""
     if stored is not None:
         return Calibration.from_dict(stored)
-    if rig_id in (None, DEFAULT_RIG_ID):
-        return SYNTHTOWN_CALIBRATION
     raise Problem(422, "unknown-rig", f"rig_id {rig_id!r} is not registered; PUT /v1/rigs/{rig_id} first")
 
 

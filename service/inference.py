@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from model.geometry import Calibration
+from sensordata.geometry import Calibration
 
 log = logging.getLogger("prfusion.service")
 

@@ -13,6 +13,8 @@ from typing import Literal
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from sensordata.rigs import SYNTHTOWN_RIG_FILE
+
 ROLES = ("reader", "operator", "admin")
 MiB = 1024 * 1024
 
@@ -29,6 +31,9 @@ class Settings(BaseSettings):
     device: str = "cpu"
     api_keys: str = Field("", repr=False)  # "reader:TOKEN,operator:TOKEN,admin:TOKEN"
     keys_file: Path | None = None  # same format, one or more per line, '#' comments
+    # The rig of rig_id "default" (and of frames sent without one) until a client PUTs /v1/rigs/default:
+    # a calib.json-format file (sensordata.rigs); shipped default: the SynthTown rig.
+    rig: Path = SYNTHTOWN_RIG_FILE
 
     # Limits (DESIGN section 5).
     max_body_bytes: int = Field(32 * MiB, ge=1024)

@@ -17,6 +17,7 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
+from sensordata.rigs import read_calibration
 from service.auth import KeyRing
 from service.decode import Limits
 from service.inference import InferenceQueue
@@ -95,6 +96,7 @@ class ServiceState:
         self.ready = threading.Event()
         self.load_error: str | None = None
         self.rigs: dict[str, dict] = {}
+        self.default_rig: dict = read_calibration(settings.rig).to_dict()  # a bad file stops the start
         self._loader: threading.Thread | None = None
 
     # -- life cycle -------------------------------------------------------------------------------
@@ -211,12 +213,13 @@ class ServiceState:
         return await loop.run_in_executor(self.store_pool, lambda: fn(*args, **kwargs))
 
     async def rig(self, rig_id: str | None) -> dict | None:
-        """The stored rig (cached: this process is the only writer); None when none is stored."""
+        """The stored rig (cached: this process is the only writer); for "default" with none stored the
+        rig file of the settings; None for any other rig that is not stored."""
         rig_id = rig_id or "default"
         if rig_id not in self.rigs:
             stored = await self.in_store(self.store.get_rig, rig_id)
             if stored is None:
-                return None
+                return self.default_rig if rig_id == "default" else None
             self.rigs[rig_id] = stored
         return self.rigs[rig_id]
 

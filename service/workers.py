@@ -60,7 +60,7 @@ def _warm_up(embedder: Any) -> None:
     """One throw-away forward pass before reporting ready: the first pass of a fresh process sets up
     oneDNN kernels and allocator pools (42 against 26 ms at batch 1 when measured), which the first
     client's request should not pay for."""
-    from synth.rig import SYNTHTOWN_CALIBRATION
+    from sensordata.rigs import SYNTHTOWN_CALIBRATION
 
     rng = np.random.default_rng(0)
     points = np.concatenate([rng.uniform(-40, 40, (4096, 3)), rng.uniform(0, 1, (4096, 1))], axis=1)

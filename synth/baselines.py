@@ -14,14 +14,15 @@ floors for the learned models to beat, not models.
 from __future__ import annotations
 
 import argparse
+import logging
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
-from model.geometry import pose_distance
-from synth.frame import Frame, Run
-from synth.readers.synthtown import read_synthtown
+from sensordata.frame import Frame, Run
+from sensordata.geometry import pose_distance
+from sensordata.readers.synthtown import read_synthtown
 
 RINGS, SECTORS, MAX_RANGE_M = 20, 60, 40.0
 
@@ -103,4 +104,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # as `prfusion` configures it
     raise SystemExit(main())

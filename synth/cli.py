@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from synth.frame import CONDITIONS
+from sensordata.frame import CONDITIONS
 from synth.generate import DEFAULT_FRAMES, generate
 
 

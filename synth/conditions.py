@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from synth.frame import CONDITIONS
+from sensordata.frame import CONDITIONS
 
 
 @dataclass(frozen=True)

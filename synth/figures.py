@@ -9,13 +9,14 @@ Renders in memory (nothing else is written) and saves small PNGs.
 from __future__ import annotations
 
 import argparse
+import logging
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from model.geometry import pose_distance
-from synth.frame import CONDITIONS, Dataset
+from sensordata.frame import CONDITIONS, Dataset
+from sensordata.geometry import pose_distance
 from synth.generate import SynthTown, synthtown_dataset
 
 BEV_RANGE_M = 40.0
@@ -120,4 +121,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO, format="%(message)s")  # as `prfusion` configures it
     raise SystemExit(main())

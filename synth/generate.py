@@ -17,14 +17,21 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from synth.frame import CONDITIONS, Dataset, Run
-from synth.layout import IMAGES_DIR, POINTS_DIR, write_calib, write_frame, write_manifest, write_poses
+from sensordata.frame import CONDITIONS, Dataset, Run
+from sensordata.synthtown_layout import (
+    GENERATOR_VERSION,
+    IMAGES_DIR,
+    POINTS_DIR,
+    write_calib,
+    write_frame,
+    write_manifest,
+    write_poses,
+)
 from synth.rig import SYNTHTOWN_CALIBRATION
 from synth.runs import FRAME_SPACING_M, Route, RunPlan, plan_runs
 from synth.town import Town, plan_route, rng_for
 
 __all__ = [
-    "GENERATOR_VERSION",
     "SynthTown",
     "generate",
     "render_dataset",
@@ -34,8 +41,6 @@ __all__ = [
     "write_run",
 ]
 
-# Bump whenever a change alters rendered bytes: caches of renders (model/data.py) are keyed by it.
-GENERATOR_VERSION = "synthtown-2"
 DEFAULT_FRAMES = 120
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from model.geometry import Calibration
+from sensordata.geometry import Calibration
 from synth.conditions import Condition, degrade_image, degrade_scan
 from synth.mesh import Material, Mesh
 from synth.rig import SYNTHTOWN_CALIBRATION

@@ -1,6 +1,7 @@
 """The SynthTown sensor rig: one front pinhole camera and a 32-beam LiDAR on the roof.
 
-This calibration is written to every SynthTown dataset's calib.json and is the service's default rig.
+This calibration is written to every SynthTown dataset's calib.json and shipped as
+sensordata/rig_files/synthtown.json, the service's default rig (a test keeps the two equal).
 Vehicle frame = LiDAR frame (x forward, y left, z up), origin at the LiDAR, ``LIDAR_HEIGHT_M`` above
 the road.
 """
@@ -9,15 +10,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from model.geometry import Calibration, Intrinsics
+from sensordata.geometry import R_CAM_LIDAR, Calibration, Intrinsics
 
 LIDAR_HEIGHT_M = 1.8
 CAMERA_IN_LIDAR_M = np.array([0.3, 0.0, -0.2])  # camera centre in the LiDAR frame
 IMAGE_WIDTH, IMAGE_HEIGHT = 320, 240
 HORIZONTAL_FOV_DEG = 90.0
-
-# LiDAR axes (x fwd, y left, z up) → OpenCV camera axes (x right, y down, z fwd).
-R_CAM_LIDAR = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 
 
 def synthtown_calibration() -> Calibration:

@@ -4,16 +4,14 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Path, Response
 
-from model.geometry import Calibration
-from service.frames import DEFAULT_RIG_ID
+from sensordata.geometry import Calibration
 from service.problems import Problem, problem_responses
 from service.routes.deps import not_found, ready_service, require_operator, require_reader
 from service.routes.schemas import ID_PATTERN, RigIn, RigOut
 from service.state import ServiceState
-from synth.rig import SYNTHTOWN_CALIBRATION
 
 router = APIRouter(tags=["rigs"])
-RigId = Path(pattern=ID_PATTERN, description="rig name; 'default' is the SynthTown rig unless replaced")
+RigId = Path(pattern=ID_PATTERN, description="rig name; 'default' is the PRFUSION_RIG file unless replaced")
 
 
 @router.put(
@@ -48,7 +46,5 @@ async def put_rig(
 async def get_rig(rig_id: str = RigId, state: ServiceState = Depends(ready_service)) -> RigOut:
     stored = await state.rig(rig_id)
     if stored is None:
-        if rig_id != DEFAULT_RIG_ID:
-            raise not_found(f"rig {rig_id!r} is not registered")
-        stored = SYNTHTOWN_CALIBRATION.to_dict()
+        raise not_found(f"rig {rig_id!r} is not registered")
     return RigOut(rig_id=rig_id, **stored)

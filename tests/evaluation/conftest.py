@@ -1,22 +1,17 @@
 """A live service for the harness tests: real uvicorn on a loopback port, the real Embedder with a tiny
-untrained checkpoint, the real store in a temporary data directory (datasets: evaluation_testdata.py)."""
+untrained checkpoint, the real store in a temporary data directory (datasets: tests.helpers.datasets)."""
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
 from model.checkpoint import init_checkpoint
 from service.app import create_app
 from service.settings import Settings
-
-# One live-server helper and one tiny model for every suite that needs a real server (see tests/service).
-sys.path.append(str(Path(__file__).resolve().parents[1] / "service"))
-from evaluation_testdata import OPERATOR_TOKEN, READER_TOKEN
-from service_testdata import TINY_MODEL, LiveServer
+from tests.helpers.datasets import OPERATOR_TOKEN, READER_TOKEN
+from tests.helpers.service import TINY_MODEL, LiveServer
 
 
 @pytest.fixture(scope="session")

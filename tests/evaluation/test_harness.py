@@ -6,21 +6,20 @@ import json
 
 import numpy as np
 import pytest
-from evaluation_testdata import OPERATOR_TOKEN, READER_TOKEN, write_tiny_dataset
 
 import prfusion_cli
+from client import FramePayload
 from evaluation.harness import (
     CACHE_NAME,
     EvalOptions,
     gaussian_noise,
-    open_dataset,
     payload_batches,
     run_evaluation,
 )
 from evaluation.report import recompute_ar1
-from service.client import FramePayload
-from synth.layout import write_calib, write_manifest, write_poses
-from synth.rig import SYNTHTOWN_CALIBRATION
+from sensordata.rigs import SYNTHTOWN_CALIBRATION
+from sensordata.synthtown_layout import write_calib, write_manifest, write_poses
+from tests.helpers.datasets import OPERATOR_TOKEN, READER_TOKEN, write_tiny_dataset
 
 
 @pytest.fixture(scope="module")
@@ -28,27 +27,22 @@ def dataset_dir(tmp_path_factory):
     return write_tiny_dataset(tmp_path_factory.mktemp("tinytown"))
 
 
+def prfusion_eval(live_server, dataset_dir, token: str, out, *flags: str) -> int:
+    """`prfusion eval` of the tiny dataset against the live server, without progress bars."""
+    argv = ["eval", "--server", live_server.url, "--dataset", str(dataset_dir), "--token", token]
+    return prfusion_cli.main([*argv, "--out", str(out), *flags, "--no-progress"])
+
+
+def operator_options(live_server, dataset_dir, out, **overrides) -> EvalOptions:
+    """The in-process harness run of the tiny dataset with the operator token (k 5, no progress)."""
+    values = {"k": 5, "progress": False, **overrides}
+    return EvalOptions(server=live_server.url, dataset=dataset_dir, token=OPERATOR_TOKEN, out=out, **values)
+
+
 @pytest.fixture(scope="module")
 def first_report(live_server, dataset_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("report")
-    code = prfusion_cli.main(
-        [
-            "eval",
-            "--server",
-            live_server.url,
-            "--dataset",
-            str(dataset_dir),
-            "--token",
-            OPERATOR_TOKEN,
-            "--out",
-            str(out),
-            "--k",
-            "5",
-            "--batch-size",
-            "3",
-            "--no-progress",
-        ]
-    )
+    code = prfusion_eval(live_server, dataset_dir, OPERATOR_TOKEN, out, "--k", "5", "--batch-size", "3")
     assert code == 0
     return out, json.loads((out / "report.json").read_text())
 
@@ -95,24 +89,12 @@ def test_cached_answers_of_another_checkpoint_or_k_are_never_reused(tmp_path):
 
 def test_rerun_does_not_re_enroll_and_reuses_cached_answers(first_report, live_server, dataset_dir, tmp_path):
     out, report = first_report
-    again = run_evaluation(
-        EvalOptions(
-            server=live_server.url, dataset=dataset_dir, token=OPERATOR_TOKEN, out=out, k=5, progress=False
-        )
-    )
+    again = run_evaluation(operator_options(live_server, dataset_dir, out))
     assert again["enrollment"]["enrolled_now"] == 0 and again["enrollment"]["already_held"] == 6
     assert again["query_timing"]["frames_sent"] == 0  # every answer came from queries.partial.jsonl
     assert again["AR@N"] == report["AR@N"]
     fresh = run_evaluation(
-        EvalOptions(
-            server=live_server.url,
-            dataset=dataset_dir,
-            token=OPERATOR_TOKEN,
-            out=tmp_path,
-            k=5,
-            progress=False,
-            max_batch_bytes=1,  # every frame in a request of its own
-        )
+        operator_options(live_server, dataset_dir, tmp_path, max_batch_bytes=1)  # a request per frame
     )
     assert fresh["query_timing"]["frames_sent"] == 8
     for one_by_one, batched in zip(fresh["queries"], report["queries"], strict=True):
@@ -128,17 +110,14 @@ def test_rerun_does_not_re_enroll_and_reuses_cached_answers(first_report, live_s
 
 def test_robustness_sweeps(live_server, dataset_dir, tmp_path):
     report = run_evaluation(
-        EvalOptions(
-            server=live_server.url,
-            dataset=dataset_dir,
-            token=OPERATOR_TOKEN,
-            out=tmp_path,
-            k=5,
+        operator_options(
+            live_server,
+            dataset_dir,
+            tmp_path,
             robustness=True,
             noise_alphas=(0.0, 0.3),
             extrinsic_grid=((0.0, 0.0), (0.5, 5.0)),
             robustness_stride=2,
-            progress=False,
         )
     )
     robustness = report["robustness"]
@@ -158,22 +137,7 @@ def test_robustness_sweeps(live_server, dataset_dir, tmp_path):
 
 
 def test_reader_token_cannot_enroll(live_server, dataset_dir, tmp_path, capsys):
-    code = prfusion_cli.main(
-        [
-            "eval",
-            "--server",
-            live_server.url,
-            "--dataset",
-            str(dataset_dir),
-            "--token",
-            READER_TOKEN,
-            "--out",
-            str(tmp_path),
-            "--section",
-            "other",
-            "--no-progress",
-        ]
-    )
+    code = prfusion_eval(live_server, dataset_dir, READER_TOKEN, tmp_path, "--section", "other")
     assert code == 1
     assert "403" in capsys.readouterr().err
 
@@ -194,11 +158,6 @@ def test_k_too_small_for_the_one_percent_rule_fails_before_any_request(tmp_path)
     options = EvalOptions(server="http://127.0.0.1:9", dataset=tmp_path, token="t", out=tmp_path / "out", k=1)
     with pytest.raises(ValueError, match="needs k ≥ 2"):
         run_evaluation(options)
-
-
-def test_open_dataset_rejects_unknown_layouts(tmp_path):
-    with pytest.raises(FileNotFoundError, match=r"manifest\.json"):
-        open_dataset(tmp_path)
 
 
 def test_gaussian_noise_is_repeatable_and_scaled():

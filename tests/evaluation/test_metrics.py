@@ -12,12 +12,12 @@ from evaluation.metrics import (
     average_recall_one_percent,
     evaluate_run,
     has_positive,
-    one_percent_n,
     rank_by_distance,
     recall_at_1_by_condition,
     recall_at_1_vs_threshold,
     true_positive_matrix,
 )
+from model.recall import one_percent_n
 
 # five database frames 30 m apart along x
 DB = np.array([[0.0, 0.0], [30.0, 0.0], [60.0, 0.0], [90.0, 0.0], [120.0, 0.0]])

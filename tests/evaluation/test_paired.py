@@ -99,7 +99,7 @@ def _hits_file(folder, checkpoint: str, town: str, right: list[bool]) -> None:
     (folder / f"{checkpoint}-{town}.json").write_text(json.dumps(payload))
 
 
-def test_hits_dirs_of_two_seeds_pool_as_further_queries(tmp_path, capsys):
+def test_hits_dirs_of_two_seeds_pool_as_further_queries(tmp_path, capsys, caplog):
     """Each --hits-dir is one training seed: the same queries count once per folder, so wins and losses
     add up over seeds; a model missing from a folder is left out, not compared on fewer queries."""
     seed0, seed1 = tmp_path / "s0", tmp_path / "s1"
@@ -121,7 +121,7 @@ def test_hits_dirs_of_two_seeds_pool_as_further_queries(tmp_path, capsys):
         3,
         1,
     )
-    assert "only-seed1" in out.err
+    assert "only-seed1" in caplog.text  # warned through the prfusion.evaluation logger
     plot = tmp_path / "misses.png"
     args = ["--reference", "ref", "--hits-dir", str(seed0), "--hits-dir", str(seed1), "--plot", str(plot)]
     assert main(args) == 0 and plot.read_bytes()[:4] == b"\x89PNG"

@@ -14,11 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from index.store import PlaceStore
+from tests.index import crash_writer
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent.parent
-sys.path.insert(0, str(HERE))
-import crash_writer  # noqa: E402
 
 KILLS = 25
 TIME_BUDGET_S = 40.0

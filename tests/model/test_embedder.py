@@ -3,11 +3,12 @@ import json
 import numpy as np
 import pytest
 import torch
-from model_testdata import TINY, synthetic_frame
 
 from model.checkpoint import file_sha256, init_checkpoint, read_checkpoint
 from model.config import VARIANTS, load_config
 from model.embedder import Embedder
+from tests.helpers.frames import synthetic_frame
+from tests.helpers.model import TINY
 
 
 @pytest.fixture(scope="module")
@@ -132,10 +133,9 @@ def test_descriptor_blocks_tile_the_descriptor(variant, blocks, tmp_path):
 
 def test_offline_evaluation_reports_each_block(tmp_path):
     """`python -m model.evaluate --blocks`: AR@1 and the share of the unit descriptor of every block."""
-    from evaluation_testdata import write_tiny_dataset
-
     from model.evaluate import evaluate
-    from synth.readers.synthtown import read_synthtown
+    from sensordata.readers.synthtown import read_synthtown
+    from tests.helpers.datasets import write_tiny_dataset
 
     init_checkpoint(tmp_path / "lf.pt", "late-fusion", TINY, seed=1)
     dataset = read_synthtown(write_tiny_dataset(tmp_path / "town"))
@@ -150,9 +150,8 @@ def test_offline_evaluation_reports_each_block(tmp_path):
 
 def test_offline_evaluation_over_several_towns_reports_each_and_the_mean(tmp_path, capsys):
     """`python -m model.evaluate --dataset A B`: a table per town and AR@1 per town with the mean."""
-    from evaluation_testdata import write_tiny_dataset
-
     from model.evaluate import main
+    from tests.helpers.datasets import write_tiny_dataset
 
     init_checkpoint(tmp_path / "pts.pt", "points", TINY, seed=1)
     towns = [write_tiny_dataset(tmp_path / name) for name in ("town-a", "town-b")]
@@ -168,9 +167,8 @@ def test_offline_evaluation_over_several_towns_reports_each_and_the_mean(tmp_pat
 
 def test_offline_evaluation_scores_block_reweighings_from_the_same_embeddings(tmp_path, capsys):
     """`--block-weights W1 W2`: one more row per weighing that names only the checkpoint's blocks."""
-    from evaluation_testdata import write_tiny_dataset
-
     from model.evaluate import main
+    from tests.helpers.datasets import write_tiny_dataset
 
     init_checkpoint(tmp_path / "lf.pt", "late-fusion", TINY, seed=1)
     town = write_tiny_dataset(tmp_path / "town")
@@ -186,10 +184,9 @@ def test_offline_evaluation_scores_block_reweighings_from_the_same_embeddings(tm
 def test_offline_evaluation_writes_per_query_hits_for_the_paired_test(tmp_path, capsys):
     """`--hits DIR`: every scored query's top-1 hit per checkpoint and town, keyed as the HTTP reports are;
     the hits of a run average to the row's R@1, and `evaluation.paired` reads the files."""
-    from evaluation_testdata import write_tiny_dataset
-
     from evaluation.paired import main as paired_main
     from model.evaluate import main
+    from tests.helpers.datasets import write_tiny_dataset
 
     for name, seed in (("a", 1), ("b", 2)):
         init_checkpoint(tmp_path / f"{name}.pt", "points", TINY, seed=seed)

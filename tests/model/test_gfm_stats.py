@@ -1,9 +1,10 @@
 import pytest
-from model_testdata import TINY, synthetic_frame
 
 from model.checkpoint import init_checkpoint
 from model.embedder import Embedder
 from model.gfm_stats import gfm_stats, main
+from tests.helpers.frames import synthetic_frame
+from tests.helpers.model import TINY
 
 
 def _frames(embedder: Embedder, n: int = 3) -> list:
@@ -28,7 +29,7 @@ def test_a_closed_gate_adds_nothing_and_an_open_gfm_adds_f_gfm(tmp_path):
 
 
 def test_command_prints_a_row_per_gfm_and_none_for_a_baseline(tmp_path, capsys):
-    from evaluation_testdata import write_tiny_dataset
+    from tests.helpers.datasets import write_tiny_dataset
 
     init_checkpoint(tmp_path / "full.pt", "prfusion++", TINY)
     init_checkpoint(tmp_path / "late.pt", "late-fusion", TINY)

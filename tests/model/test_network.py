@@ -2,13 +2,14 @@
 
 import pytest
 import torch
-from model_testdata import TINY, synthetic_frame
 
 from model.batch import collate
 from model.config import load_config
 from model.network import PlaceNet
 from model.preprocess import prepare_frame
-from synth.rig import SYNTHTOWN_CALIBRATION
+from sensordata.rigs import SYNTHTOWN_CALIBRATION
+from tests.helpers.frames import synthetic_frame
+from tests.helpers.model import TINY
 
 
 def _net(variant: str, **overrides) -> PlaceNet:

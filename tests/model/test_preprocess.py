@@ -1,8 +1,6 @@
 import numpy as np
 import pytest
-from model_testdata import synthetic_frame
 
-from model.geometry import Calibration, project_points
 from model.preprocess import (
     PreprocessConfig,
     canonical_order,
@@ -11,6 +9,8 @@ from model.preprocess import (
     preprocess_points,
     project_tokens,
 )
+from sensordata.geometry import Calibration, project_points
+from tests.helpers.frames import synthetic_frame
 
 CFG = PreprocessConfig(max_points=2000, max_tokens_3d=64)
 

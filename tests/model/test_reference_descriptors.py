@@ -24,8 +24,8 @@ import torch
 
 from model.checkpoint import CHECKPOINT_DIR
 from model.embedder import Embedder
+from sensordata.rigs import SYNTHTOWN_CALIBRATION
 from synth.generate import synthtown_dataset
-from synth.rig import SYNTHTOWN_CALIBRATION
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 REFERENCE_DIR = Path(__file__).resolve().parent / "reference_descriptors"

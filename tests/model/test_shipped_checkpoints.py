@@ -9,7 +9,7 @@ import pytest
 from model.checkpoint import DEFAULT_CHECKPOINT
 from model.config import MAIN_VARIANTS
 from model.embedder import Embedder
-from synth.rig import SYNTHTOWN_CALIBRATION
+from sensordata.rigs import SYNTHTOWN_CALIBRATION
 
 EXPECTED_DIM = {"image-gem": 128, "points": 128, "late-fusion": 256, "prfusion": 384, "prfusion++": 384}
 

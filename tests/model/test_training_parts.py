@@ -4,9 +4,9 @@ import torch
 
 from model.augment import augment_image, augment_points
 from model.data import PairSampler, TownFrames
-from model.geometry import project_points
 from model.losses import batch_hard_triplet_loss, pairwise_distances
 from model.recall import one_percent_n, recall_at_n, top1_hits
+from sensordata.geometry import project_points
 
 
 def test_batch_hard_triplet_loss_hand_computed():
@@ -134,11 +134,10 @@ def test_block_losses_score_each_modality_block_on_its_own():
 
 
 def test_fusion_lr_scale_puts_every_fusion_parameter_and_only_those_in_a_slower_group():
-    from model_testdata import TINY
-
     from model.config import load_config
     from model.network import PlaceNet
     from model.train import TRAIN_DEFAULTS, parameter_groups
+    from tests.helpers.model import TINY
 
     net = PlaceNet(load_config("prfusion++", TINY))
     assert len(parameter_groups(net, TRAIN_DEFAULTS)) == 1  # the default: one rate, old states resume

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict
 
-from service.soak import crash_cycles
+from tools.soak import crash_cycles
 
 KILLS = 20
 

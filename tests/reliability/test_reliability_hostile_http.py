@@ -14,7 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from service.soak import SOAK_TOKEN, ServerProcess, soak_frame
+from tools.server import ADMIN_TOKEN, ServerProcess
+from tools.soak import soak_frame
 
 PNG, GOOD_POINTS = soak_frame(1)
 RSS_HEADROOM_MB = 400  # over the RSS after start-up; a decoded 100000² image alone would be 28 GiB
@@ -149,4 +150,4 @@ def test_tokens_never_reach_the_logs(server, client):
     assert client.get("/v1/places/nope").status_code == 404
     log = server.log_path.read_text()
     assert '"event": "request"' in log  # debug access log lines were written
-    assert SOAK_TOKEN not in log and WRONG_TOKEN not in log
+    assert ADMIN_TOKEN not in log and WRONG_TOKEN not in log

@@ -7,7 +7,8 @@ from dataclasses import asdict
 
 import pytest
 
-from service.soak import ServerProcess, run_load
+from tools.server import ServerProcess
+from tools.soak import run_load
 
 SECONDS = 20
 

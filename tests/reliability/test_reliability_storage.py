@@ -14,7 +14,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.soak import ServerProcess, multipart, soak_frame, stored_place_ids
+from tools.server import ServerProcess
+from tools.soak import multipart, soak_frame, stored_place_ids
 
 
 def _mount(*args: str) -> None:

@@ -4,22 +4,13 @@ checkpoint) and the real PlaceStore in a temporary data directory."""
 from __future__ import annotations
 
 from collections.abc import Iterator
-from pathlib import Path
 
 import httpx
 import pytest
-from service_testdata import TINY_MODEL, TOKENS, LiveServer, make_settings
 
-from model.checkpoint import init_checkpoint
+from client import PRFusionClient
 from service.app import create_app
-from service.client import PRFusionClient
-
-
-@pytest.fixture(scope="session")
-def tiny_checkpoint(tmp_path_factory) -> Path:
-    path = tmp_path_factory.mktemp("ckpt") / "tiny-prfusion++.pt"
-    init_checkpoint(path, "prfusion++", overrides=TINY_MODEL, seed=0)
-    return path
+from tests.helpers.service import TOKENS, LiveServer, make_settings
 
 
 @pytest.fixture(scope="module")

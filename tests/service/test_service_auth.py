@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import pytest
-from service_testdata import TOKENS, auth
+
+from tests.helpers.service import TOKENS, auth
 
 # (method, path, minimum role)
 PROTECTED = [

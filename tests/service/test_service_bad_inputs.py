@@ -11,9 +11,11 @@ import time
 import cv2
 import numpy as np
 import pytest
-from service_testdata import auth, place_count, synthetic_frame
 
-GOOD_IMAGE, GOOD_POINTS = synthetic_frame(900)
+from tests.helpers.frames import encoded_frame
+from tests.helpers.service import auth, place_count
+
+GOOD_IMAGE, GOOD_POINTS = encoded_frame(900)
 GOOD_META = {"place_id": "bad-1", "section": "bad", "x": 0.0, "y": 0.0}
 
 
@@ -216,7 +218,7 @@ def test_descriptor_of_wrong_dimension(http):
 
 
 def test_bad_frame_in_a_batch_stores_nothing(http, live):
-    frames = [synthetic_frame(910 + i) for i in range(3)]
+    frames = [encoded_frame(910 + i) for i in range(3)]
     files = []
     for i, (image, points) in enumerate(frames):
         files.append(("image", ("i.png", image)))
@@ -231,7 +233,7 @@ def test_bad_frame_in_a_batch_stores_nothing(http, live):
 
 
 def test_batch_part_counts_and_size(http, live):
-    image, points = synthetic_frame(920)
+    image, points = encoded_frame(920)
     files = [("image", ("i.png", image)), ("points", ("p.bin", points))]
     before = place_count(live)
     response = http.post(
@@ -250,7 +252,7 @@ def test_batch_part_counts_and_size(http, live):
 def test_duplicate_place_ids_in_a_batch(http, live):
     files = []
     for i in range(2):
-        image, points = synthetic_frame(930 + i)
+        image, points = encoded_frame(930 + i)
         files += [("image", ("i.png", image)), ("points", ("p.bin", points))]
         files.append(("meta", (None, json.dumps({"place_id": "dup", "section": "d", "x": 0, "y": 0}))))
     before = place_count(live)

@@ -6,10 +6,11 @@ import json
 
 import numpy as np
 import pytest
-from service_testdata import auth, place_count, synthetic_frame
 
-from service.client import APIError, frame_payload
-from synth.rig import SYNTHTOWN_CALIBRATION
+from client import APIError, frame_payload
+from sensordata.rigs import SYNTHTOWN_CALIBRATION
+from tests.helpers.frames import encoded_frame
+from tests.helpers.service import auth, place_count
 
 
 def test_health_and_ready(http):
@@ -41,7 +42,7 @@ def test_info(reader, tiny_checkpoint):
 
 
 def test_enroll_is_idempotent_and_conflicts_on_a_different_frame(operator, reader, live):
-    image, points = synthetic_frame(1)
+    image, points = encoded_frame(1)
     meta = {"place_id": "idem-1", "section": "idem", "x": 1.5, "y": -2.0, "tags": {"run": "db"}}
     before = place_count(live)
     first = operator.enroll(image, points, meta)
@@ -56,7 +57,7 @@ def test_enroll_is_idempotent_and_conflicts_on_a_different_frame(operator, reade
     assert again.status_code == 200
     assert again.json()["status"] == "unchanged" and again.json()["seq"] == first["seq"]
 
-    other_image, other_points = synthetic_frame(2)
+    other_image, other_points = encoded_frame(2)
     with pytest.raises(APIError) as conflict:
         operator.enroll(other_image, other_points, meta)
     assert conflict.value.status == 409 and "replace=true" in conflict.value.detail
@@ -72,7 +73,7 @@ def test_enroll_is_idempotent_and_conflicts_on_a_different_frame(operator, reade
 
 
 def test_enroll_without_place_id_derives_a_stable_id(operator):
-    image, points = synthetic_frame(3)
+    image, points = encoded_frame(3)
     meta = {"section": "noid", "x": 0.0, "y": 0.0}
     first = operator.enroll(image, points, meta)
     second = operator.enroll(image, points, meta)
@@ -81,7 +82,7 @@ def test_enroll_without_place_id_derives_a_stable_id(operator):
 
 
 def test_query_finds_the_enrolled_frame_first(operator, reader):
-    frames = [synthetic_frame(100 + i) for i in range(4)]
+    frames = [encoded_frame(100 + i) for i in range(4)]
     metas = [
         {"place_id": f"q-{i}", "section": "qsec", "x": float(i), "y": 2.0 * i, "z": 0.5} for i in range(4)
     ]
@@ -103,7 +104,7 @@ def test_query_finds_the_enrolled_frame_first(operator, reader):
 
 
 def test_query_batch_matches_single_queries(operator, reader):
-    frames = [synthetic_frame(200 + i) for i in range(3)]
+    frames = [encoded_frame(200 + i) for i in range(3)]
     operator.enroll_batch(
         frames, [{"place_id": f"b-{i}", "section": "bsec", "x": 0.0, "y": 0.0} for i in range(3)]
     )
@@ -117,7 +118,7 @@ def test_query_batch_matches_single_queries(operator, reader):
 
 
 def test_descriptor_route_and_query_by_descriptor(operator, reader):
-    frame = synthetic_frame(300)
+    frame = encoded_frame(300)
     operator.enroll(*frame, {"place_id": "d-0", "section": "dsec", "x": 3.0, "y": 4.0})
     descriptor = reader.descriptor(*frame)
     assert descriptor.shape == (96,) and np.isfinite(descriptor).all()
@@ -129,15 +130,15 @@ def test_descriptor_route_and_query_by_descriptor(operator, reader):
 
 
 def test_query_without_usable_rig_falls_back_to_no_lfm(reader):
-    image, points = synthetic_frame(301, size=(200, 200))  # aspect ratio differs from the 320x240 rig
+    image, points = encoded_frame(301, size=(200, 200))  # aspect ratio differs from the 320x240 rig
     answer = reader.query(image, points, k=1)
     assert answer["lfm"] is False
-    image, points = synthetic_frame(301)
+    image, points = encoded_frame(301)
     assert reader.query(image, points, k=1)["lfm"] is True
 
 
 def test_list_pages_with_a_cursor(operator, reader):
-    frames = [synthetic_frame(400 + i) for i in range(5)]
+    frames = [encoded_frame(400 + i) for i in range(5)]
     operator.enroll_batch(
         frames, [{"place_id": f"l-{i}", "section": "lsec", "x": 0.0, "y": 0.0} for i in range(5)]
     )
@@ -153,7 +154,7 @@ def test_list_pages_with_a_cursor(operator, reader):
 
 
 def test_sections_and_deletes(operator, reader, live):
-    frames = [synthetic_frame(500 + i) for i in range(3)]
+    frames = [encoded_frame(500 + i) for i in range(3)]
     operator.enroll_batch(
         frames, [{"place_id": f"s-{i}", "section": "gone", "x": 0.0, "y": 0.0} for i in range(3)]
     )
@@ -186,7 +187,7 @@ def test_rigs_put_get_and_use(operator, reader):
     np.testing.assert_allclose(rig["T_cam_lidar"], calib["T_cam_lidar"])
     assert rig["intrinsics"] == calib["intrinsics"]
     assert reader.rig("default")["intrinsics"]["width"] == 320
-    frame = synthetic_frame(600)
+    frame = encoded_frame(600)
     with_rig = reader.descriptor(*frame, rig_id="rig-a")
     default = reader.descriptor(*frame)
     np.testing.assert_allclose(with_rig, default, atol=1e-6)  # same calibration, same descriptor
@@ -200,7 +201,7 @@ def test_rig_changes_the_descriptor(operator, reader):
     shifted = json.loads(json.dumps(calib))
     shifted["T_cam_lidar"][0][3] += 3.0
     operator.put_rig("rig-shifted", shifted)
-    frame = synthetic_frame(601)
+    frame = encoded_frame(601)
     assert not np.allclose(
         reader.descriptor(*frame, rig_id="rig-shifted"), reader.descriptor(*frame), atol=1e-6
     )
@@ -242,7 +243,7 @@ def test_service_descriptor_equals_the_model_on_the_same_frame(reader, tiny_chec
 
     from model.embedder import Embedder
 
-    image_bytes, points_bytes = synthetic_frame(777)
+    image_bytes, points_bytes = encoded_frame(777)
     image = cv2.imdecode(np.frombuffer(image_bytes, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
     points = np.frombuffer(points_bytes, np.float32).reshape(-1, 4)
     embedder = Embedder.load(tiny_checkpoint)
@@ -253,7 +254,7 @@ def test_service_descriptor_equals_the_model_on_the_same_frame(reader, tiny_chec
 
 
 def test_unknown_meta_keys_are_ignored_and_sections_may_have_spaces(operator, reader):
-    image, points = synthetic_frame(800)
+    image, points = encoded_frame(800)
     meta = {"place_id": "extra-1", "section": "map A", "x": 1.0, "y": 2.0, "condition": "sun", "frame": 7}
     assert operator.enroll(image, points, meta)["status"] == "created"
     assert {"section": "map A", "places": 1} in reader.sections()
@@ -265,11 +266,10 @@ def test_unknown_meta_keys_are_ignored_and_sections_may_have_spaces(operator, re
 def test_async_client_runs_concurrent_queries(operator, live):
     import asyncio
 
-    from service_testdata import TOKENS
+    from client import AsyncPRFusionClient
+    from tests.helpers.service import TOKENS
 
-    from service.client import AsyncPRFusionClient
-
-    frames = [synthetic_frame(850 + i) for i in range(4)]
+    frames = [encoded_frame(850 + i) for i in range(4)]
     operator.enroll_batch(
         frames, [{"place_id": f"async-{i}", "section": "async", "x": 0, "y": 0} for i in range(4)]
     )

@@ -13,10 +13,10 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, given, settings
 from schemathesis import checks
-from service_testdata import auth
 
 from service.app import create_app
 from service.settings import Settings
+from tests.helpers.service import auth
 
 MAX_EXAMPLES = int(os.environ.get("PRFUSION_SCHEMATHESIS_EXAMPLES", "20"))  # raise it for a longer hunt
 CHECKS = [

@@ -17,10 +17,10 @@ import pytest
 from service.auth import KeyRing
 from service.cli import main as serve_main
 from service.decode import Limits, decode_image, decode_points, image_size_from_header
-from service.demo import ensure_dev_keys
 from service.inference import InferenceQueue
 from service.problems import Problem
 from service.settings import Settings, is_loopback_host, parse_keys
+from tools.demo import ensure_dev_keys
 
 
 def test_parse_keys_and_errors():
@@ -249,8 +249,8 @@ def test_not_ready_is_503(tmp_path):
 
 
 def test_failed_load_is_a_permanent_503_and_the_client_stops_waiting(tmp_path):
+    from client import PRFusionClient
     from service.app import create_app
-    from service.client import PRFusionClient
 
     def broken_embedder(settings):
         raise ValueError("checkpoint.pt: weights do not match its config")

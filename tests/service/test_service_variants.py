@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import pytest
-from service_testdata import TINY_MODEL, TOKENS, LiveServer, make_settings, synthetic_frame
 
+from client import APIError, PRFusionClient
 from model.checkpoint import init_checkpoint
 from service.app import create_app
-from service.client import APIError, PRFusionClient
+from tests.helpers.frames import encoded_frame
+from tests.helpers.service import TINY_MODEL, TOKENS, LiveServer, make_settings
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +24,7 @@ def prfusion_server(tmp_path_factory):
 def test_prfusion_without_calibration(prfusion_server):
     with PRFusionClient(prfusion_server.url, TOKENS["operator"]) as client:
         assert client.info()["uses_calibration"] is False
-        frame = synthetic_frame(1000)
+        frame = encoded_frame(1000)
         enrolled = client.enroll(*frame, {"place_id": "v-1", "section": "v", "x": 0.0, "y": 0.0})
         assert enrolled["lfm"] is False
         answer = client.query(*frame, k=1)

@@ -10,21 +10,22 @@ import time
 import httpx
 import numpy as np
 import pytest
-from service_testdata import TOKENS, LiveServer, make_settings, synthetic_frame
 
+from client import PRFusionClient
 from model.checkpoint import file_sha256
 from model.embedder import Embedder
+from sensordata.rigs import SYNTHTOWN_CALIBRATION
 from service.app import create_app
-from service.client import PRFusionClient
 from service.decode import Limits, decode_frame
 from service.workers import ModelProcess, WorkerError
-from synth.rig import SYNTHTOWN_CALIBRATION
+from tests.helpers.frames import encoded_frame
+from tests.helpers.service import TOKENS, LiveServer, make_settings
 
 
 def _frames(seeds):
     frames = []
     for seed in seeds:
-        image_bytes, points_bytes = synthetic_frame(seed)
+        image_bytes, points_bytes = encoded_frame(seed)
         decoded = decode_frame(image_bytes, points_bytes, "points.bin", Limits())
         frames.append((decoded.image, decoded.points, SYNTHTOWN_CALIBRATION))
     return frames
@@ -91,7 +92,7 @@ def test_server_with_worker_processes_answers_like_one_without(tmp_path, tiny_ch
             state = server.app.state.service
             assert len(state.model_processes) == (2 if processes else 0)
             with PRFusionClient(server.url, TOKENS["operator"]) as client:
-                frames = [synthetic_frame(820 + i) for i in range(4)]
+                frames = [encoded_frame(820 + i) for i in range(4)]
                 metas = [{"place_id": f"w-{i}", "section": "w", "x": float(i), "y": 0.0} for i in range(4)]
                 client.enroll_batch(frames, metas)
                 answers.append([client.query(*frames[i], k=2)["results"] for i in (0, 3)])

@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from model.geometry import pose_distance
 from prfusion_cli import main as prfusion
-from synth.frame import CONDITIONS
+from sensordata.frame import CONDITIONS
+from sensordata.geometry import pose_distance
+from sensordata.readers.synthtown import read_synthtown
 from synth.generate import SynthTown, generate, synthtown_dataset
-from synth.readers.synthtown import read_synthtown
 from synth.rig import SYNTHTOWN_CALIBRATION
 from synth.runs import MAX_LATERAL_OFFSET_M
 
@@ -152,3 +152,12 @@ def test_plan_rejects_bad_requests():
         SynthTown.plan(1, frames=3, conditions=("sun", "sun"))
     with pytest.raises(ValueError, match="at least 1"):
         SynthTown.plan(1, frames=0)
+
+
+def test_shipped_rig_file_is_the_generator_rig():
+    """sensordata/rig_files/synthtown.json (the service's default rig) is exactly the rig SynthTown renders
+    with: a regenerated file (sensordata.rigs.write_calibration) must be committed with a rig change."""
+    from sensordata.rigs import SYNTHTOWN_CALIBRATION as SHIPPED
+
+    assert SHIPPED.intrinsics == SYNTHTOWN_CALIBRATION.intrinsics
+    assert np.array_equal(SHIPPED.T_cam_lidar, SYNTHTOWN_CALIBRATION.T_cam_lidar)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.geometry import project_points
+from sensordata.geometry import project_points
 from synth.conditions import condition_for
 from synth.mesh import Material, MeshBuilder, box, ground_quad
 from synth.render import LidarSpec, Renderer, camera_rays_lidar_frame
