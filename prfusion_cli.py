@@ -46,14 +46,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def configure_command_logging() -> None:
-    """The layers' loggers (prfusion.model, .synth, .evaluation, ...) say progress on stderr, plain, as
-    the commands' prints did; `prfusion serve` replaces this with the service's JSON logging."""
-    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    """The layers' loggers (prfusion.model, prfusion.evaluation, ...) say progress on stderr, plain, as
+    the commands' prints did; other libraries' loggers stay at WARNING (httpx logs every request at
+    INFO). Not for `prfusion serve`, which configures the service's JSON logging itself."""
+    logging.basicConfig(level=logging.WARNING, format="%(message)s", stream=sys.stderr)
+    logging.getLogger("prfusion").setLevel(logging.INFO)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    configure_command_logging()
+    if argv[:1] != ["serve"]:
+        configure_command_logging()
     # Build only the chosen subcommand's parser so `prfusion synth` does not import torch/FastAPI.
     if argv and argv[0] in SUBCOMMANDS:
         module_name, help_text = SUBCOMMANDS[argv[0]]

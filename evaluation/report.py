@@ -295,5 +295,6 @@ def compare_main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(message)s")  # as `prfusion` configures it
+    logging.basicConfig(format="%(message)s")  # as `prfusion` configures it: our loggers at INFO
+    logging.getLogger("prfusion").setLevel(logging.INFO)
     raise SystemExit(compare_main())

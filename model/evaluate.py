@@ -271,5 +271,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(level=logging.INFO, format="%(message)s")  # as `prfusion` configures it
+    logging.basicConfig(format="%(message)s")  # as `prfusion` configures it: our loggers at INFO
+    logging.getLogger("prfusion").setLevel(logging.INFO)
     raise SystemExit(main())

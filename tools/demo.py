@@ -21,7 +21,7 @@ from service.decode import frame_sha256
 from service.settings import ROLES, parse_keys
 from service.state import ServiceState
 
-log = logging.getLogger("prfusion.service")
+log = logging.getLogger("prfusion.tools")
 DEMO_SECTION = "demo"
 DEMO_SEED = 7
 DEMO_FRAMES = 32
