@@ -12,7 +12,6 @@ from the file (`recompute_ar1` does that):
 from __future__ import annotations
 
 import json
-import logging
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -295,6 +294,4 @@ def compare_main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(format="%(message)s")  # as `prfusion` configures it: our loggers at INFO
-    logging.getLogger("prfusion").setLevel(logging.INFO)
     raise SystemExit(compare_main())

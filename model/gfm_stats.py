@@ -14,7 +14,6 @@ with and without the bias.
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +115,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(format="%(message)s")  # as `prfusion` configures it: our loggers at INFO
-    logging.getLogger("prfusion").setLevel(logging.INFO)
     raise SystemExit(main())

@@ -14,7 +14,6 @@ floors for the learned models to beat, not models.
 from __future__ import annotations
 
 import argparse
-import logging
 
 import cv2
 import numpy as np
@@ -104,6 +103,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(format="%(message)s")  # as `prfusion` configures it: our loggers at INFO
-    logging.getLogger("prfusion").setLevel(logging.INFO)
     raise SystemExit(main())

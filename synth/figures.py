@@ -9,7 +9,6 @@ Renders in memory (nothing else is written) and saves small PNGs.
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
 import cv2
@@ -121,6 +120,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    logging.basicConfig(format="%(message)s")  # as `prfusion` configures it: our loggers at INFO
-    logging.getLogger("prfusion").setLevel(logging.INFO)
     raise SystemExit(main())
