@@ -207,6 +207,9 @@ class TrainingConfig(_Section):
     # 1e-4 against 1e-3 for the point backbone (their tools/options.py: fusion_lr, cloud_lr); 1 = one rate.
     fusion_lr_scale: float = 1.0
     seed: int = 0
+    # Datasets given by path (any layout `open_dataset` reads) instead of the SynthTown seeds.
+    train_data: tuple[str, ...] = ()
+    val_data: str | None = None
 
     def __post_init__(self) -> None:
         super().__post_init__()

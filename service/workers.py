@@ -60,7 +60,7 @@ def _warm_up(embedder: Any) -> None:
     """One throw-away forward pass before reporting ready: the first pass of a fresh process sets up
     oneDNN kernels and allocator pools and is much slower than the next, which the first client's
     request should not pay for."""
-    from synth.rig import SYNTHTOWN_CALIBRATION
+    from sensordata.rigs import SYNTHTOWN_CALIBRATION
 
     rng = np.random.default_rng(0)
     points = np.concatenate([rng.uniform(-40, 40, (4096, 3)), rng.uniform(0, 1, (4096, 1))], axis=1)

@@ -19,9 +19,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from model.geometry import pose_distance
-from synth.frame import Frame, Run
-from synth.readers.synthtown import read_synthtown
+from sensordata.frame import Frame, Run
+from sensordata.geometry import pose_distance
+from sensordata.readers.synthtown import read_synthtown
 
 RINGS, SECTORS, MAX_RANGE_M = 20, 60, 40.0
 

@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from model.geometry import pose_distance
-from synth.frame import CONDITIONS, Dataset
+from sensordata.frame import CONDITIONS, Dataset
+from sensordata.geometry import pose_distance
 from synth.generate import SynthTown, synthtown_dataset
 
 BEV_RANGE_M = 40.0

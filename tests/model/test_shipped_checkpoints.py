@@ -10,7 +10,7 @@ import torch
 from model.checkpoint import CHECKPOINT_DIR, DEFAULT_CHECKPOINT
 from model.config import LEGACY_DEFAULTS, ModelConfig
 from model.embedder import Embedder
-from synth.rig import SYNTHTOWN_CALIBRATION
+from sensordata.rigs import SYNTHTOWN_CALIBRATION
 
 EXPECTED_DIM = {"image-gem": 128, "points": 128, "late-fusion": 256, "prfusion": 384, "prfusion++": 384}
 
