@@ -5,7 +5,6 @@ screenshot of the page when a test fails."""
 from __future__ import annotations
 
 import re
-import sys
 from collections.abc import Iterator
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -15,8 +14,9 @@ import numpy as np
 import pytest
 from playwright.sync_api import expect
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
-from console_testdata import (
+from model.checkpoint import init_checkpoint
+from service.app import create_app
+from tests.console.console_testdata import (
     CHROMIUM,
     CHROMIUM_ARGS,
     RUN_FRAMES,
@@ -26,10 +26,8 @@ from console_testdata import (
     SEED_SECTION,
     TIMEOUT_MS,
 )
-from service_testdata import TINY_MODEL, LiveServer, auth, make_settings, synthetic_frame
-
-from model.checkpoint import init_checkpoint
-from service.app import create_app
+from tests.helpers.frames import encoded_frame
+from tests.helpers.service import TINY_MODEL, LiveServer, auth, make_settings
 
 
 @pytest.hookimpl(hookwrapper=True, tryfirst=True)
@@ -56,7 +54,7 @@ def live(tmp_path_factory, tiny_checkpoint) -> Iterator[LiveServer]:
     server.start()
     files, metas = [], []
     for i in range(SEED_FRAMES):
-        png, scan = synthetic_frame(1000 + i)
+        png, scan = encoded_frame(1000 + i)
         files += [
             ("image", (f"s{i}.png", png, "image/png")),
             ("points", (f"s{i}.bin", scan, "application/octet-stream")),
@@ -84,7 +82,7 @@ def synthtown_run(tmp_path_factory) -> Path:
     (run / "points").mkdir()
     rows = ["frame,x,y,z,yaw,timestamp"]
     for i in range(RUN_FRAMES):
-        png, scan = synthetic_frame(i)
+        png, scan = encoded_frame(i)
         (run / "images" / f"{i:06d}.png").write_bytes(png)
         (run / "points" / f"{i:06d}.bin").write_bytes(scan)
         rows.append(f"{i},{i * 15.0:.1f},{30.0 * np.sin(i / 2.0):.2f},0.0,{i * 0.1:.1f},{i * 0.5:.1f}")

@@ -6,9 +6,10 @@ import re
 
 import httpx
 import pytest
-from console_testdata import RUN_FRAMES, RUN_NAME, SEED_FRAMES, SEED_SECTION, sign_in
 from playwright.sync_api import expect
-from service_testdata import auth
+
+from tests.console.console_testdata import RUN_FRAMES, RUN_NAME, SEED_FRAMES, SEED_SECTION, sign_in
+from tests.helpers.service import auth
 
 PAGES = [
     ("/", "#signin-form"),

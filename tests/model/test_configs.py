@@ -7,7 +7,6 @@ import json
 
 import pytest
 import torch
-from model_testdata import TINY, synthetic_frame
 
 from model.batch import collate
 from model.checkpoint import read_checkpoint, save_checkpoint
@@ -23,6 +22,8 @@ from model.config import (
 from model.embedder import Embedder
 from model.network import PlaceNet, descriptor_dim
 from model.preprocess import prepare_frame
+from tests.helpers.frames import synthetic_frame
+from tests.helpers.model import TINY
 
 # Smaller still than TINY where it costs nothing: an image of 64×48 and a few hundred points.
 SMALL = {**TINY, "preprocess": {**TINY["preprocess"], "image_width": 64, "image_height": 48}}

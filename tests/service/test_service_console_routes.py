@@ -1,4 +1,4 @@
-"""The console's server side: /, offline /docs and /redoc, whoami, stats, thumbnails (DESIGN section 5)."""
+"""The console's server side: /, offline /docs and /redoc, whoami, stats and thumbnails."""
 
 from __future__ import annotations
 
@@ -8,14 +8,15 @@ import re
 import cv2
 import numpy as np
 import pytest
-from service_testdata import LiveServer, auth, make_settings, synthetic_frame
 
 from service.app import create_app
 from service.thumbnails import MAX_THUMB_BYTES, THUMB_HEIGHT, THUMB_WIDTH, encode_thumbnail
+from tests.helpers.frames import encoded_frame
+from tests.helpers.service import LiveServer, auth, make_settings
 
 
 def _enroll(http, place_id: str, seed: int, section: str = "console") -> None:
-    png, scan = synthetic_frame(seed)
+    png, scan = encoded_frame(seed)
     meta = {"place_id": place_id, "section": section, "x": float(seed), "y": 0.0}
     response = http.post(
         "/v1/places",
@@ -54,7 +55,7 @@ def test_whoami_tells_each_role(http):
 def test_stats_count_queries_and_their_latency(http):
     _enroll(http, "stats-1", 11)
     before = http.get("/v1/stats", headers=auth("reader")).json()
-    png, scan = synthetic_frame(11)
+    png, scan = encoded_frame(11)
     files = {"image": ("q.png", png, "image/png"), "points": ("q.bin", scan, "application/octet-stream")}
     for _ in range(3):
         assert http.post("/v1/query", files=files, headers=auth("reader")).status_code == 200
