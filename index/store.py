@@ -23,8 +23,6 @@ import dataclasses
 import fcntl
 import json
 import logging
-import math
-import numbers
 import os
 import queue
 import sqlite3
@@ -40,6 +38,7 @@ from tqdm import tqdm
 
 from index import db
 from index.ann import AnnConfig, PlaceIndex
+from index.base import check_checkpoint, validate_queries, validate_records
 from index.rwlock import ReadWriteLock
 from index.snapshot import SnapshotError, SnapshotHeader, read_snapshot, remove_stale_temps, write_snapshot
 from index.types import (
@@ -124,6 +123,8 @@ def _lock_data_dir(data_dir: Path) -> int:
 
 class PlaceStore:
     """Durable place database with L2 descriptor search; see the module docstring for the guarantees."""
+
+    shared = False  # one process per data directory (the lock file): caches of its reads stay valid
 
     def __init__(
         self,
@@ -457,6 +458,11 @@ class PlaceStore:
             self._closed = True
             self._release()
 
+    def ping(self) -> None:
+        """The embedded store is up exactly while it is open."""
+        if self._closed:
+            raise StoreError("the place store is closed")
+
     def __enter__(self) -> PlaceStore:
         return self
 
@@ -590,45 +596,10 @@ class PlaceStore:
 
     def _validate_records(self, records: Sequence[PlaceRecord]) -> np.ndarray:
         """Check every record before anything is written; returns the (n, dim) float32 descriptors."""
-        seen: set[str] = set()
-        vectors = np.zeros((len(records), self.dim), dtype=np.float32)
-        for row, record in enumerate(records):
-            pid = record.place_id
-            if not isinstance(pid, str) or not pid:
-                raise ValueError(f"record {row}: place_id must be a non-empty string, got {pid!r}")
-            if pid in seen:
-                raise ValueError(f"place_id {pid!r} appears more than once in this batch")
-            seen.add(pid)
-            if not isinstance(record.section, str) or not record.section:
-                raise ValueError(f"place {pid!r}: section must be a non-empty string")
-            if not isinstance(record.frame_sha256, str) or not record.frame_sha256:
-                raise ValueError(f"place {pid!r}: frame_sha256 must be a non-empty string")
-            for name in ("x", "y", "z", "yaw"):
-                value = getattr(record, name)
-                if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-                    raise ValueError(f"place {pid!r}: {name} must be a finite number, got {value!r}")
-            if not isinstance(record.tags, dict) or not all(
-                isinstance(k, str) and isinstance(v, str) for k, v in record.tags.items()
-            ):
-                raise ValueError(f"place {pid!r}: tags must map strings to strings")
-            vectors[row] = self._checked_vector(np.asarray(record.descriptor), f"place {pid!r}")
-        return vectors
-
-    def _checked_vector(self, descriptor: np.ndarray, what: str) -> np.ndarray:
-        if descriptor.shape != (self.dim,):
-            raise DescriptorMismatchError(
-                f"{what}: descriptor has shape {descriptor.shape}, this store holds ({self.dim},) descriptors"
-            )
-        if not np.issubdtype(descriptor.dtype, np.number) or not np.all(np.isfinite(descriptor)):
-            raise ValueError(f"{what}: descriptor has non-finite values")
-        return descriptor.astype(np.float32)
+        return validate_records(records, self.dim)
 
     def _check_checkpoint(self, checkpoint_sha256: str | None) -> None:
-        if checkpoint_sha256 is not None and checkpoint_sha256 != self.checkpoint_sha256:
-            raise DescriptorMismatchError(
-                f"descriptors come from checkpoint {checkpoint_sha256[:12]}…, the store holds checkpoint "
-                f"{self.checkpoint_sha256[:12]}…; re-embed instead of mixing checkpoints"
-            )
+        check_checkpoint(self.checkpoint_sha256, checkpoint_sha256)
 
     def get(self, place_id: str) -> PlaceRecord | None:
         with self._read_conn() as conn:
@@ -690,14 +661,7 @@ class PlaceStore:
     ) -> list[list[Hit]]:
         """k nearest places per query row, L2 distance ascending; ``section`` restricts to one section."""
         self._check_checkpoint(checkpoint_sha256)
-        if isinstance(k, bool) or not isinstance(k, int | np.integer) or k < 1:
-            raise ValueError(f"k must be a positive integer, got {k!r}")
-        matrix = np.asarray(queries)
-        if matrix.ndim != 2 or matrix.shape[1] != self.dim:
-            raise DescriptorMismatchError(f"queries have shape {matrix.shape}, expected (batch, {self.dim})")
-        if not np.issubdtype(matrix.dtype, np.number) or not np.all(np.isfinite(matrix)):
-            raise ValueError("queries have non-finite values")
-        matrix = np.ascontiguousarray(matrix, dtype=np.float32)
+        matrix = validate_queries(queries, k, self.dim)
         if self._closed:
             raise StoreError("the place store is closed")
         with self._index_lock.read():
