@@ -257,8 +257,9 @@ class MilvusPlaceStore:
             built = str(meta.get("checkpoint_sha256"))[:12]
             raise DescriptorMismatchError(
                 f"the Milvus collection {self.collection} was built with checkpoint {built}… but this "
-                f"replica runs checkpoint {self.checkpoint_sha256[:12]}…; descriptors of different checkpoints are "
-                "not comparable: re-embed the places, or run this replica with the collection's checkpoint"
+                f"replica runs checkpoint {self.checkpoint_sha256[:12]}…; descriptors of different "
+                "checkpoints are not comparable: re-embed the places, or run this replica with the "
+                "collection's checkpoint"
             )
 
     def _read_index_type(self) -> None:
