@@ -57,6 +57,17 @@ class Settings(BaseSettings):
     index_ann: Literal["ivf", "hnsw", "flat"] = "ivf"
     index_flat_max: int = Field(50_000, ge=0)
 
+    # Where places live (index/base.py STORES): "embedded" (SQLite + FAISS under data_dir, one process)
+    # or "milvus" (a Milvus server or cluster shared by any number of replicas; index/milvus.py).
+    store: Literal["embedded", "milvus"] = "embedded"
+    milvus_uri: str = "http://127.0.0.1:19530"
+    milvus_token: str = Field("", repr=False)  # "user:password" or an API key; empty without auth
+    milvus_db: str = ""  # empty: Milvus's "default" database
+    milvus_collection_prefix: str = Field("prfusion_", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")
+    milvus_consistency: Literal["Strong", "Bounded", "Session", "Eventually"] = "Strong"
+    milvus_index: Literal["FLAT", "IVF_FLAT", "HNSW"] = "HNSW"
+    milvus_timeout_s: float = Field(5.0, gt=0)  # per Milvus call: a dead server is a quick 503, not a hang
+
     log_level: str = "info"
     demo: bool = False
 

@@ -17,6 +17,8 @@ from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
+from index.base import PlaceStoreBackend, open_store
+from index.types import StoreError
 from service.auth import KeyRing
 from service.decode import Limits
 from service.inference import InferenceQueue
@@ -39,7 +41,7 @@ class EmbedderLike(Protocol):
 
 
 EmbedderFactory = Callable[[Settings], EmbedderLike]
-StoreFactory = Callable[[Settings, EmbedderLike], Any]
+StoreFactory = Callable[[Settings, EmbedderLike], "PlaceStoreBackend"]
 StartupHook = Callable[["ServiceState"], None]
 
 
@@ -49,15 +51,27 @@ def default_embedder(settings: Settings) -> EmbedderLike:
     return Embedder.load(settings.checkpoint, device=settings.device)
 
 
-def default_store(settings: Settings, embedder: EmbedderLike) -> Any:
-    from index.store import PlaceStore
+def store_options(settings: Settings) -> dict[str, Any]:
+    """The options of the store ``settings.store`` names, from the settings (one entry per store)."""
+    if settings.store == "milvus":
+        return {
+            "uri": settings.milvus_uri,
+            "token": settings.milvus_token,
+            "db_name": settings.milvus_db,
+            "collection_prefix": settings.milvus_collection_prefix,
+            "consistency": settings.milvus_consistency,
+            "index_type": settings.milvus_index,
+            "timeout_s": settings.milvus_timeout_s,
+        }
+    return {"data_dir": settings.data_dir, "ann": settings.index_ann, "flat_max": settings.index_flat_max}
 
-    return PlaceStore(
-        settings.data_dir,
+
+def default_store(settings: Settings, embedder: EmbedderLike) -> PlaceStoreBackend:
+    return open_store(
+        settings.store,
         dim=embedder.descriptor_dim,
         checkpoint_sha256=embedder.checkpoint_sha256,
-        ann=settings.index_ann,
-        flat_max=settings.index_flat_max,
+        **store_options(settings),
     )
 
 
@@ -84,7 +98,7 @@ class ServiceState:
         self._store_factory = store_factory
         self._on_ready = on_ready
         self.embedder: EmbedderLike | None = None
-        self.store: Any = None
+        self.store: PlaceStoreBackend | None = None
         self.inference: InferenceQueue | None = None
         self.model_processes: list[Any] = []  # service.workers.ModelProcess when inference_processes
         self.store_pool = ThreadPoolExecutor(max_workers=4, thread_name_prefix="prfusion-store")
@@ -211,14 +225,26 @@ class ServiceState:
         return await loop.run_in_executor(self.store_pool, lambda: fn(*args, **kwargs))
 
     async def rig(self, rig_id: str | None) -> dict | None:
-        """The stored rig (cached: this process is the only writer); None when none is stored."""
+        """The stored rig; None when none is stored. Cached when this process is the store's only
+        writer; read every time from a shared store, which another replica may update."""
         rig_id = rig_id or "default"
-        if rig_id not in self.rigs:
+        if rig_id not in self.rigs or getattr(self.store, "shared", False):
             stored = await self.in_store(self.store.get_rig, rig_id)
             if stored is None:
                 return None
             self.rigs[rig_id] = stored
         return self.rigs[rig_id]
+
+    async def require_store(self) -> None:
+        """503 while the store cannot serve (a shared store's server is down); what /readyz checks."""
+        ping = getattr(self.store, "ping", None)  # a test double may not have one
+        if ping is None:
+            return
+        try:
+            await self.in_store(ping)
+        except StoreError as err:
+            detail = f"the place store does not answer: {err}"
+            raise Problem(503, "store-unavailable", detail, headers={"Retry-After": "2"}) from err
 
     async def refresh_places(self) -> int:
         count = await self.in_store(self.store.count)

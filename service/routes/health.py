@@ -37,6 +37,7 @@ async def healthz() -> Health:
 )
 async def readyz(state: ServiceState = Depends(service_state)) -> Ready:
     state.require_ready()
+    await state.require_store()
     return Ready(status="ready", places=await state.refresh_places())
 
 
