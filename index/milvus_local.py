@@ -174,7 +174,7 @@ class LocalMilvus:
             self.process.wait(timeout=30)
         self.process = None
 
-    def stop(self, grace: float = 20.0) -> None:
+    def stop(self, grace: float = 5.0) -> None:
         """SIGTERM, then SIGKILL after ``grace`` seconds."""
         if self.process is None:
             return

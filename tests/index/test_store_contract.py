@@ -89,7 +89,12 @@ def test_a_refused_batch_writes_nothing(store):
 
 def test_records_round_trip(store):
     record = dataclasses.replace(
-        make_records(1)[0], z=1.25, yaw=-0.5, rig_id="rig-a", timestamp="2026-01-01T00:00:00Z", tags={"k": "v"}
+        make_records(1)[0],
+        z=1.25,
+        yaw=-0.5,
+        rig_id="rig-a",
+        timestamp="2026-01-01T00:00:00Z",
+        tags={"k": "v"},
     )
     created = store.add([record])[0].place
     got = store.get(record.place_id)
@@ -202,7 +207,9 @@ def test_milvus_refuses_a_collection_it_did_not_make(milvus_server, milvus_prefi
     client.create_collection(name, dimension=DIM)
     client.close()
     with pytest.raises(StoreError, match="not made by this service"):
-        open_store("milvus", dim=DIM, checkpoint_sha256=SHA, uri=milvus_server.uri, collection_prefix=milvus_prefix)
+        open_store(
+            "milvus", dim=DIM, checkpoint_sha256=SHA, uri=milvus_server.uri, collection_prefix=milvus_prefix
+        )
 
 
 def test_milvus_unreachable_is_storage_unavailable_quickly():

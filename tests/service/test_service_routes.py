@@ -1,15 +1,35 @@
-"""Every route of API v1 through a real uvicorn server (DESIGN section 5)."""
+"""Every route of API v1 through a real uvicorn server (DESIGN section 5), once per place store:
+the embedded SQLite + FAISS store and Milvus (the session's real server, tests/conftest.py)."""
 
 from __future__ import annotations
 
 import json
+import uuid
 
 import numpy as np
 import pytest
-from service_testdata import auth, place_count, synthetic_frame
+from service_testdata import LiveServer, auth, make_settings, place_count, synthetic_frame
 
-from service.client import APIError, frame_payload
+from service.app import create_app
+from service.client import APIError, PRFusionClient, frame_payload
 from synth.rig import SYNTHTOWN_CALIBRATION
+
+
+@pytest.fixture(scope="module", params=["embedded", "milvus"])
+def live(request, tmp_path_factory, tiny_checkpoint):
+    """The module's server, over each store in turn (overrides the conftest's embedded-only one)."""
+    store: dict = {"store": request.param}
+    if request.param == "milvus":
+        server = request.getfixturevalue("milvus_server")
+        store |= {"milvus_uri": server.uri, "milvus_collection_prefix": f"r{uuid.uuid4().hex[:10]}_"}
+    settings = make_settings(
+        tmp_path_factory.mktemp("var"), tiny_checkpoint, max_body_bytes=4 * 1024 * 1024, **store
+    )
+    server = LiveServer(create_app(settings))
+    server.start(wait_ready=False)
+    PRFusionClient(server.url).wait_ready(timeout=300)  # Milvus may still be starting: generous
+    yield server
+    server.stop()
 
 
 def test_health_and_ready(http):
