@@ -62,6 +62,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", action="store_true", help="one JSON object per line on stdout")
     parser.add_argument("--out", help="also append the JSON lines to this file")
+    parser.add_argument(
+        "--store",
+        help="bench whole place stores side by side instead of bare FAISS: comma list of "
+        "embedded,milvus (index/base.py STORES); rows 'store-<kind>'",
+    )
+    parser.add_argument(
+        "--milvus-uri", help="Milvus to bench against (default: start a local one, index/milvus_local.py)"
+    )
+    parser.add_argument(
+        "--milvus-index", default="HNSW,IVF_FLAT,FLAT", help="Milvus index types to bench, comma list"
+    )
+    parser.add_argument(
+        "--milvus-consistency", default="Strong,Bounded", help="Milvus consistency levels to time searches at"
+    )
+    parser.add_argument(
+        "--milvus-time-tick-ms", type=int, default=200, help="proxy.timeTickInterval of the local Milvus"
+    )
 
 
 def random_unit(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
@@ -333,6 +350,126 @@ def bench_store(args: argparse.Namespace, places: int) -> dict:
     }
 
 
+def _exact_top1(database: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    import faiss
+
+    flat = faiss.IndexFlatL2(database.shape[1])
+    flat.add(database)
+    return flat.search(queries, 1)[1][:, 0]
+
+
+def bench_place_stores(args: argparse.Namespace, places: int, kinds: list[str]) -> Iterator[dict]:
+    """Each store through the same PlaceStoreBackend calls the service makes: add in batches of 64
+    (the HTTP batch limit; each add is the idempotency read + the write), single revisit queries
+    (p50/p99, k), section-filtered queries, recall@1 against exact search."""
+    import faiss
+
+    from index.base import open_store
+    from index.types import PlaceRecord
+
+    rng = np.random.default_rng(args.seed)
+    database = random_unit(rng, places, args.dim)
+    queries = revisit_queries(rng, database, args.queries, args.revisit_noise)
+    truth = _exact_top1(database, queries)
+    batch = 64
+    server = None
+    try:
+        for kind in kinds:
+            variants: list[dict] = [{}]
+            if kind == "milvus":
+                if args.milvus_uri is None and server is None:
+                    from index.milvus_local import LocalMilvus
+
+                    server = LocalMilvus(
+                        tempfile.mkdtemp(prefix="prfusion-bench-milvus-"),
+                        time_tick_ms=args.milvus_time_tick_ms,
+                    )
+                    server.start()
+                uri = args.milvus_uri or server.uri
+                variants = [
+                    {
+                        "uri": uri,
+                        "index_type": t,
+                        "collection_prefix": f"bench{int(time.time())}_{t.lower()}_",
+                    }
+                    for t in args.milvus_index.split(",")
+                ]
+            for options in variants:
+                with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as data_dir:
+                    if kind == "embedded":
+                        options = {"data_dir": data_dir}
+                    yield from _bench_one_store(
+                        args, kind, options, database, queries, truth, batch, PlaceRecord, open_store, faiss
+                    )
+    finally:
+        if server is not None:
+            server.stop()
+
+
+def _bench_one_store(args, kind, options, database, queries, truth, batch, record_type, open_store, faiss):
+    places = len(database)
+    store = open_store(kind, dim=args.dim, checkpoint_sha256="bench" * 13, **options)
+    try:
+        started = time.perf_counter()
+        for start in tqdm(
+            range(0, places, batch), desc=f"{kind} add {places}", unit="batch", file=sys.stderr
+        ):
+            records = [
+                record_type(f"p{i:08d}", f"s{i // 1000}", float(i), 0.0, database[i], f"frame{i}")
+                for i in range(start, min(start + batch, places))
+            ]
+            store.add(records)
+        add_s = time.perf_counter() - started
+        started = time.perf_counter()
+        if kind == "milvus":
+            store.snapshot()  # seal the segments so Milvus builds the index (a fleet map is long sealed)
+            _wait_milvus_indexed(store, places)
+        ready_s = time.perf_counter() - started
+        faiss.omp_set_num_threads(1)  # the service setting (index/threads.py)
+        levels = args.milvus_consistency.split(",") if kind == "milvus" else [None]
+        for level in levels:
+            if level is not None:
+                store.consistency = level
+            found = [store.search(q[None], 1)[0][0].place_id for q in queries]
+            recall = float(np.mean([f == f"p{t:08d}" for f, t in zip(found, truth, strict=True)]))
+            samples = time_single_queries(lambda q: store.search(q, args.k), queries)
+            section_samples = time_single_queries(lambda q: store.search(q, args.k, section="s0"), queries)
+            info = store.info()
+            yield {
+                "index": f"store-{kind}",
+                "places": places,
+                "dim": args.dim,
+                "k": args.k,
+                "add_per_s": round(places / add_s),
+                "add_batch": batch,
+                "search_ms_p50": percentile_ms(samples, 50),
+                "search_ms_p99": percentile_ms(samples, 99),
+                "section_search_ms_p50": percentile_ms(section_samples, 50),
+                "recall_at_1": round(recall, 4),
+                "queries": "revisit",
+                "memory_mb": None,
+                "store_index_type": info.get("index_type"),
+                "store_params": info.get("params"),
+                "consistency": level,
+                "time_tick_ms": args.milvus_time_tick_ms if kind == "milvus" else None,
+                "index_ready_s": round(ready_s, 2),
+                "machine": machine(),
+            }
+    finally:
+        store.close()
+
+
+def _wait_milvus_indexed(store, places: int, timeout: float = 1800.0) -> None:
+    client = store._client
+    names = client.list_indexes(store.collection)
+    deadline = time.monotonic() + timeout
+    while names and time.monotonic() < deadline:
+        described = client.describe_index(store.collection, names[0])
+        if int(described.get("indexed_rows", 0)) >= places and described.get("state") == "Finished":
+            return
+        time.sleep(1.0)
+
+
 def machine() -> str:
     return f"{available_cores()}-core CPU, no GPU"
 
@@ -361,6 +498,15 @@ def main(args: argparse.Namespace) -> int:
             out.write(line + "\n")
             out.flush()
 
+    if args.store:
+        try:
+            for places in sizes:
+                for row in bench_place_stores(args, places, args.store.split(",")):
+                    emit(row)
+        finally:
+            if out is not None:
+                out.close()
+        return 0
     try:
         emit(
             {
