@@ -8,7 +8,7 @@ The documents are prose written by people around blocks written by this module. 
     <!-- /bench -->
 
 where KIND names a renderer below (``model``, ``runtime``, ``http``, ``index``, ``index-ivf``,
-``index-hnsw``) and
+``index-hnsw``, ``index-stores``) and
 ``run`` picks a recorded run of that bench (0 = the first, -1 = the latest, the default). Every figure in
 a block comes from the JSON a ``prfusion bench ... --record`` run appended, so re-running the bench and
 then this command refreshes the document; ``--check`` exits 1 when the document is out of date.
@@ -373,7 +373,70 @@ def render_index_hnsw(bench_dir: Path, run: int) -> str:
     )
 
 
+def store_runs(rows: list[dict]) -> list[list[dict]]:
+    """``bench index --store`` rows grouped into runs: a run starts at its first store-embedded row."""
+    runs: list[list[dict]] = []
+    for row in rows:
+        starts = row["index"] == "store-embedded" and (not runs or runs[-1][-1]["index"] != "store-embedded")
+        if not runs or starts:
+            runs.append([])
+        runs[-1].append(row)
+    return runs
+
+
+def render_index_stores(bench_dir: Path, run: int) -> str:
+    """Whole place stores side by side (``prfusion bench index --store embedded,milvus``)."""
+    rows_in = pick(store_runs(read_jsonl(bench_dir / "index-stores.jsonl")), run, "index-stores.jsonl")
+    embedded = next((r for r in rows_in if r["index"] == "store-embedded"), None)
+    base = embedded["search_ms_p50"] if embedded else None
+    rows = []
+    for r in rows_in:
+        ratio = f"{r['search_ms_p50'] / base:.1f}×" if base else "–"
+        tick = f", tick {r['time_tick_ms']} ms" if r.get("time_tick_ms") and r.get("consistency") else ""
+        rows.append(
+            [
+                r["index"].removeprefix("store-"),
+                r.get("store_index_type") or "–",
+                (r.get("consistency") or "–") + tick,
+                fmt(r["places"]),
+                fmt(r["add_per_s"]),
+                fmt(r["search_ms_p50"], 2),
+                fmt(r["search_ms_p99"], 2),
+                fmt(r.get("section_search_ms_p50"), 2),
+                fmt(r["recall_at_1"], 3),
+                ratio,
+            ]
+        )
+    text = table(
+        [
+            "store",
+            "index",
+            "consistency",
+            "places",
+            "add/s (batches of 64)",
+            "query p50 ms",
+            "query p99 ms",
+            "section query p50 ms",
+            "recall@1 (revisit)",
+            "p50 vs embedded",
+        ],
+        rows,
+    )
+    strong = [r for r in rows_in if r["index"] == "store-milvus" and r.get("consistency") == "Strong"]
+    if base and strong:
+        best = min(strong, key=lambda r: r["search_ms_p50"])
+        text += (
+            f"\n\nAcceptance at {fmt(best['places'])} places, Milvus at Strong consistency (best index, "
+            f"{best['store_index_type']}): p50 within 3× of the embedded store: "
+            f"{verdict(best['search_ms_p50'] <= 3 * base)} ({best['search_ms_p50'] / base:.1f}×); "
+            f"recall@1 ≥ 0.98: {verdict(min(r['recall_at_1'] for r in strong) >= 0.98)}. "
+            f"Machine: {rows_in[0].get('machine')}."
+        )
+    return text
+
+
 RENDERERS: dict[str, Callable[[Path, int], str]] = {
+    "index-stores": render_index_stores,
     "model": render_model,
     "runtime": render_runtime,
     "http": render_http,
