@@ -3,6 +3,7 @@
 ``milvus-server`` as shipped fixes the embedded etcd's peer port (2380) and client port, so two servers on
 one machine collide; this wrapper writes the package's config template with an embedded-etcd config
 file of its own, so every port is free-picked (or given) and any number of servers run side by side.
+The binary is unpacked once per machine (``PRFUSION_MILVUS_CACHE``, default ``~/.cache/prfusion``).
 The server process is the ``milvus`` binary itself (no wrapper in between), so :meth:`kill` is a real
 ``kill -9`` of the database and :meth:`start` on the same data directory is a restart that recovers
 what it had persisted.
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import fcntl
 import os
 import random
 import signal
@@ -45,6 +47,21 @@ def free_port() -> int:
 
 
 _HANDED_OUT: set[int] = set()  # ports this process gave out, not yet bound by the server
+
+
+def unpacked_binary() -> Path:
+    """The ``milvus`` binary and its libraries, unpacked once per machine (the package ships them
+    lzma-compressed; unpacking takes a minute on a loaded machine, so not once per data directory)."""
+    import milvus
+    from milvus import _initialize_data_files
+
+    cache = Path(os.environ.get("PRFUSION_MILVUS_CACHE", Path.home() / ".cache" / "prfusion"))
+    base = cache / f"milvus-{milvus.__version__}"
+    base.mkdir(parents=True, exist_ok=True)
+    with open(base / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # another process may be unpacking the same files
+        _initialize_data_files(str(base))  # skips the files whose checksum file matches
+    return base / "bin" / "milvus"
 
 
 class LocalMilvus:
@@ -117,13 +134,10 @@ class LocalMilvus:
 
     def start(self, timeout: float = START_TIMEOUT_S) -> str:
         """Start (or restart) the server and wait until it answers; returns its URI."""
-        from milvus import _initialize_data_files
-
         if self.process is not None and self.process.poll() is None:
             return self.uri
         self._write_config()
-        _initialize_data_files(str(self.data_dir))
-        binary = self.data_dir / "bin" / "milvus"
+        binary = unpacked_binary()
         logs = self.data_dir / "logs"
         run_dir = self.data_dir / "run"
         run_dir.mkdir(parents=True, exist_ok=True)
