@@ -67,6 +67,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="server inference workers to compare (PRFUSION_WORKERS), comma separated, e.g. 1,2",
     )
     parser.add_argument(
+        "--replicas",
+        help="instead of the settings comparison: API replicas over one place store, e.g. "
+        "'embedded:1,milvus:1,milvus:2' (Milvus: a local server, index/milvus_local.py)",
+    )
+    parser.add_argument("--out", type=Path, help="with --replicas: append the JSON report to this file")
+    parser.add_argument(
+        "--milvus-time-tick-ms", type=int, default=20, help="proxy.timeTickInterval (--replicas)"
+    )
+    parser.add_argument(
         "--processes",
         default=str(int(defaults["inference_processes"].default)),
         help="1: workers are processes, 0: threads of the server (PRFUSION_INFERENCE_PROCESSES); e.g. 1,0",
@@ -112,9 +121,12 @@ class Server:
         torch_threads: int,
         workers: int = 1,
         processes: bool = True,
+        env: dict[str, str] | None = None,
+        token: str | None = None,
     ) -> None:
         self.port = _free_port()
-        self.token = secrets.token_urlsafe(16)
+        self.token = token or secrets.token_urlsafe(16)
+        extra_env = env or {}
         env = {
             **os.environ,
             "PRFUSION_API_KEYS": f"admin:{self.token}",
@@ -123,6 +135,7 @@ class Server:
             "PRFUSION_TORCH_THREADS": str(torch_threads),
             "PRFUSION_WORKERS": str(workers),
             "PRFUSION_INFERENCE_PROCESSES": "1" if processes else "0",
+            **extra_env,
         }
         command = [sys.executable, str(REPO_ROOT / "prfusion_cli.py"), "serve", "--port", str(self.port)]
         command += ["--data-dir", str(data_dir)]
@@ -157,8 +170,12 @@ def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
 
-def measure_queries(url: str, token: str, frames: list[FramePayload], clients: int, total: int) -> dict:
-    """``total`` queries spread over ``clients`` threads, each with its own connection."""
+def measure_queries(
+    url: str | list[str], token: str, frames: list[FramePayload], clients: int, total: int
+) -> dict:
+    """``total`` queries spread over ``clients`` threads, each with its own connection; with several
+    URLs (replicas) client i talks to replica i mod N, as a round-robin load balancer would."""
+    urls = [url] if isinstance(url, str) else list(url)
     per_client = max(2, total // clients)  # run() asks for at least _PER_CLIENT
     latencies: list[float] = []
     server_timings: list[dict[str, float]] = []
@@ -167,7 +184,7 @@ def measure_queries(url: str, token: str, frames: list[FramePayload], clients: i
     errors: list[str] = []
 
     def worker(index: int) -> None:
-        with PRFusionClient(url, token, timeout=300) as client:
+        with PRFusionClient(urls[index % len(urls)], token, timeout=300) as client:
             barrier.wait()
             for j in range(per_client):
                 frame = frames[(index * per_client + j) % len(frames)]
@@ -320,7 +337,85 @@ def run(args: argparse.Namespace) -> dict:
     }
 
 
+def run_replicas(args: argparse.Namespace) -> dict:
+    """Each ``store:N`` setup in turn: N servers over one store, enrolment through the first, queries
+    spread over all N at each client level. Setups are measured one after the other (each alone on
+    the machine), not interleaved: N servers of one setup and N of the next do not fit in memory here."""
+    levels = [int(c) for c in args.clients.split(",") if c.strip()]
+    setups = [(kind, int(n)) for kind, n in (item.split(":") for item in args.replicas.split(","))]
+    db_frames, metas, query_frames = _synthtown_payloads(args.seed, args.frames)
+    token = secrets.token_urlsafe(16)
+    results = []
+    milvus = None
+    with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as root:
+        try:
+            for number, (kind, replicas) in enumerate(setups):
+                env: dict[str, str] = {"PRFUSION_STORE": kind}
+                if kind == "milvus":
+                    if milvus is None:
+                        from index.milvus_local import LocalMilvus
+
+                        milvus = LocalMilvus(Path(root) / "milvus", time_tick_ms=args.milvus_time_tick_ms)
+                        milvus.start()
+                    env |= {
+                        "PRFUSION_MILVUS_URI": milvus.uri,
+                        "PRFUSION_MILVUS_COLLECTION_PREFIX": f"bench{number}_",
+                    }
+                data_dir = Path(root) / f"setup{number}"
+                servers = [
+                    Server(args.checkpoint, data_dir, 8, 1, workers=1, env=env, token=token)
+                    for _ in range(replicas)
+                ]
+                try:
+                    for server in servers:
+                        with PRFusionClient(server.url, token, timeout=300) as client:
+                            client.wait_ready(timeout=600)
+                    with PRFusionClient(servers[0].url, token, timeout=300) as client:
+                        info = client.info()
+                        enroll = measure_enroll(client, db_frames, metas, args.batch)
+                    urls = [server.url for server in servers]
+                    queries = []
+                    for clients in levels:
+                        measure_queries(urls, token, query_frames, clients, 2 * clients)  # warm-up
+                        total = max(args.queries, _PER_CLIENT * clients)
+                        queries.append(measure_queries(urls, token, query_frames, clients, total))
+                finally:
+                    for server in servers:
+                        server.stop()
+                results.append(
+                    {
+                        "store": kind,
+                        "replicas": replicas,
+                        "index": f"{info.get('index_backend')}/{info.get('index_type')}",
+                        "workers_per_replica": 1,
+                        "batch_enroll": enroll,
+                        "queries": queries,
+                    }
+                )
+        finally:
+            if milvus is not None:
+                milvus.stop()
+    return {
+        "bench": "http-replicas",
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores (shared, loaded), no GPU",
+        "load_average_1m": round(os.getloadavg()[0], 2),
+        "model": info["model"],
+        "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped default",
+        "milvus_time_tick_ms": args.milvus_time_tick_ms,
+        "command": "prfusion bench http " + " ".join(sys.argv[3:]),
+        "recorded_at": time.strftime("%Y-%m-%d"),
+        "setups": results,
+    }
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.replicas:
+        report = run_replicas(args)
+        print(json.dumps(report, indent=None if args.out else 2))
+        if args.out:
+            with open(args.out, "a") as out:
+                out.write(json.dumps(report) + "\n")
+        return 0
     report = run(args)
     if args.json:
         print(json.dumps(report, indent=2))
