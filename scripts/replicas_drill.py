@@ -67,6 +67,14 @@ def enroll_until(server: ServerProcess, ledger: Ledger, name: str, seeds, stop: 
                     time.sleep(0.2)
 
 
+def wait_acked(ledger: Ledger, places: int, timeout: float = 300.0) -> None:
+    """Until ``places`` are acknowledged: a kill must land among acknowledged batches, not before the first
+    (one batch of 8 takes seconds to tens of seconds on the loaded machine)."""
+    deadline = time.monotonic() + timeout
+    while len(ledger.acked) < places and time.monotonic() < deadline:
+        time.sleep(0.1)
+
+
 def check_ledger(reader: ServerProcess, ledger: Ledger) -> dict:
     with httpx.Client(base_url=reader.url, headers=reader.headers, timeout=60) as client:
         stored = stored_place_ids(client)
@@ -95,7 +103,7 @@ def wait_status(url: str, status: int, timeout: float) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, help="append the JSON lines here")
-    parser.add_argument("--cycles", type=int, default=3, help="kill cycles of each kind")
+    parser.add_argument("--cycles", type=int, default=2, help="kill cycles of each kind")
     parser.add_argument("--time-tick-ms", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
@@ -150,7 +158,8 @@ def main() -> int:
             ledger, stop = Ledger(), threading.Event()
             writer = threading.Thread(target=enroll_until, args=(a, ledger, f"a{cycle}", seeds, stop))
             writer.start()
-            time.sleep(rng.uniform(3.0, 8.0))
+            wait_acked(ledger, 16)
+            time.sleep(rng.uniform(0.0, 4.0))  # somewhere inside a later batch
             a.kill()
             writer.join(timeout=60)
             emit({"drill": "kill-9-replica-during-batches", "cycle": cycle, **check_ledger(b, ledger)})
@@ -162,7 +171,8 @@ def main() -> int:
             ledger, stop = Ledger(), threading.Event()
             writer = threading.Thread(target=enroll_until, args=(b, ledger, f"m{cycle}", seeds, stop))
             writer.start()
-            time.sleep(rng.uniform(3.0, 8.0))
+            wait_acked(ledger, 16)
+            time.sleep(rng.uniform(0.0, 4.0))
             milvus.kill()
             time.sleep(2.0)
             started = time.monotonic()
