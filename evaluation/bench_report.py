@@ -8,7 +8,7 @@ The documents are prose written by people around blocks written by this module. 
     <!-- /bench -->
 
 where KIND names a renderer below (``model``, ``runtime``, ``http``, ``index``, ``index-ivf``,
-``index-hnsw``, ``index-stores``) and
+``index-hnsw``, ``index-stores``, ``http-replicas``) and
 ``run`` picks a recorded run of that bench (0 = the first, -1 = the latest, the default). Every figure in
 a block comes from the JSON a ``prfusion bench ... --record`` run appended, so re-running the bench and
 then this command refreshes the document; ``--check`` exits 1 when the document is out of date.
@@ -435,7 +435,37 @@ def render_index_stores(bench_dir: Path, run: int) -> str:
     return text
 
 
+def render_http_replicas(bench_dir: Path, run: int) -> str:
+    """``prfusion bench http --replicas ...``: 1 and 2 API replicas over one store."""
+    report = pick(read_jsonl(bench_dir / "http-replicas.jsonl"), run, "http-replicas.jsonl")
+    rows = []
+    for setup in report["setups"]:
+        for level in setup["queries"]:
+            rows.append(
+                [
+                    setup["store"],
+                    setup["replicas"],
+                    setup["index"],
+                    fmt(setup["batch_enroll"]["frames_per_s"], 2),
+                    level["clients"],
+                    fmt(level["p50_ms"]),
+                    fmt(level["p99_ms"]),
+                    fmt(level["throughput_qps"], 2),
+                    fmt(level["server_ms"].get("search")),
+                    level["errors"],
+                ]
+            )
+    header = ["store", "replicas", "index", "enrol frames/s", "clients", "p50 ms", "p99 ms", "queries/s"]
+    text = table([*header, "server search ms (median)", "errors"], rows)
+    return text + (
+        f"\n\nModel {report['model']} ({report['checkpoint']}), one inference worker per replica, "
+        f"Milvus time tick {report['milvus_time_tick_ms']} ms; {report['machine']}, load average "
+        f"{report['load_average_1m']}.{recorded(report)}"
+    )
+
+
 RENDERERS: dict[str, Callable[[Path, int], str]] = {
+    "http-replicas": render_http_replicas,
     "index-stores": render_index_stores,
     "model": render_model,
     "runtime": render_runtime,
