@@ -222,3 +222,67 @@ def test_records_from_before_worker_processes_read_as_threads(tmp_path):
     write_jsonl(tmp_path / "http.jsonl", [record])
     text = bench_report.render_http(tmp_path, -1)
     assert "| 2 threads | 1 |" in text and "Default server" not in text
+
+
+def store_row(kind: str, p50: float, recall: float, consistency: str | None, index_type: str) -> dict:
+    return {
+        "index": f"store-{kind}",
+        "places": 100_000,
+        "add_per_s": 1000,
+        "search_ms_p50": p50,
+        "search_ms_p99": 2 * p50,
+        "section_search_ms_p50": p50,
+        "recall_at_1": recall,
+        "store_index_type": index_type,
+        "consistency": consistency,
+        "time_tick_ms": 20 if consistency else None,
+        "machine": "2-core CPU, no GPU",
+    }
+
+
+def test_store_blocks_say_whether_milvus_met_the_targets(tmp_path):
+    write_jsonl(
+        tmp_path / "index-stores.jsonl",
+        [
+            store_row("embedded", 1.0, 0.985, None, "ivf"),
+            store_row("milvus", 40.0, 0.99, "Strong", "HNSW"),
+            store_row("milvus", 2.5, 0.99, "Bounded", "HNSW"),
+        ],
+    )
+    text = bench_report.render_index_stores(tmp_path, -1)
+    assert "| milvus | HNSW | Strong, tick 20 ms | 100,000 |" in text
+    assert "p50 within 3× of the embedded store: missed (40.0×)" in text
+    assert "recall@1 ≥ 0.98: met" in text
+    write_jsonl(
+        tmp_path / "http-replicas.jsonl",
+        [
+            {
+                "model": "prfusion++",
+                "checkpoint": "shipped default",
+                "milvus_time_tick_ms": 20,
+                "machine": "x86_64, 2 CPU cores",
+                "load_average_1m": 9.0,
+                "setups": [
+                    {
+                        "store": "milvus",
+                        "replicas": 2,
+                        "index": "milvus/HNSW",
+                        "batch_enroll": {"frames_per_s": 3.5},
+                        "queries": [
+                            {
+                                "clients": 4,
+                                "p50_ms": 100.0,
+                                "p99_ms": 300.0,
+                                "throughput_qps": 9.5,
+                                "server_ms": {"search": 30.0},
+                                "errors": 0,
+                            }
+                        ],
+                    }
+                ],
+            }
+        ],
+    )
+    assert "| milvus | 2 | milvus/HNSW | 3.50 | 4 | 100.0 | 300.0 | 9.50 | 30.0 | 0 |" in (
+        bench_report.render_http_replicas(tmp_path, -1)
+    )
