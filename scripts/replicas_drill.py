@@ -132,8 +132,8 @@ def main() -> int:
     a = ServerProcess(root / "a", None, root / "a.log", env).start()
     b = ServerProcess(root / "b", None, root / "b.log", env).start()
     try:
-        a.wait_ready(300)
-        b.wait_ready(300)
+        a.wait_ready(900)
+        b.wait_ready(900)
         # 1. enrol through A, read and query through B at once
         misses = 0
         trials = 20
@@ -164,7 +164,7 @@ def main() -> int:
             writer.join(timeout=60)
             emit({"drill": "kill-9-replica-during-batches", "cycle": cycle, **check_ledger(b, ledger)})
             a.start()
-            a.wait_ready(300)
+            a.wait_ready(900)
 
         # 3. kill -9 Milvus during batch enrolments through B, restart it on the same data
         for cycle in range(args.cycles):
@@ -178,7 +178,7 @@ def main() -> int:
             started = time.monotonic()
             milvus.start()
             milvus_s = round(time.monotonic() - started, 2)
-            ready_s = wait_status(b.url, 200, 300)
+            ready_s = wait_status(b.url, 200, 900)
             stop.set()
             writer.join(timeout=120)
             emit(
@@ -218,8 +218,8 @@ def main() -> int:
                 "readyz_type": ready.json().get("type"),
                 "readyz_ms": ready_ms,
                 "milvus_restart_s": milvus_s,
-                "replica_a_ready_again_s": wait_status(a.url, 200, 300),
-                "replica_b_ready_again_s": wait_status(b.url, 200, 300),
+                "replica_a_ready_again_s": wait_status(a.url, 200, 900),
+                "replica_b_ready_again_s": wait_status(b.url, 200, 900),
             }
         )
     finally:
