@@ -577,8 +577,11 @@ class MilvusPlaceStore:
     def ping(self) -> None:
         """A cheap round trip to the server; StorageUnavailableError when it does not answer."""
         loaded = self._call("reach the server", self._client.get_load_state, self.collection)
-        if "Loaded" not in str(loaded.get("state", "")):
-            raise StorageUnavailableError(f"Milvus collection {self.collection} is not loaded ({loaded})")
+        state = str(loaded.get("state", ""))
+        if "NotLoad" in state:  # e.g. released by an operator: load it again rather than stay unready
+            self._call("load the collection", self._client.load_collection, self.collection)
+        elif "Loaded" not in state:
+            raise StorageUnavailableError(f"Milvus collection {self.collection} is not loaded yet ({state})")
 
     def close(self) -> None:
         self._closed = True
