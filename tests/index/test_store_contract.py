@@ -261,3 +261,12 @@ def test_congruence_same_top_k_from_both_stores(opener, seed):
     assert [r.place_id for r in embedded.list(section="s2", limit=50)] == [
         r.place_id for r in milvus.list(section="s2", limit=50)
     ]
+
+
+def test_milvus_ping_loads_a_released_collection_again(opener):
+    store = opener("milvus")
+    store.add(make_records(3))
+    store._client.release_collection(store.collection)
+    store.ping()  # loads it: a replica must not stay unready because an operator released it
+    store.ping()
+    assert store.count() == 3
