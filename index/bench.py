@@ -361,7 +361,9 @@ def _exact_top1(database: np.ndarray, queries: np.ndarray) -> np.ndarray:
 def bench_place_stores(args: argparse.Namespace, places: int, kinds: list[str]) -> Iterator[dict]:
     """Each store through the same PlaceStoreBackend calls the service makes: add in batches of 64
     (the HTTP batch limit; each add is the idempotency read + the write), single revisit queries
-    (p50/p99, k), section-filtered queries, recall@1 against exact search."""
+    (p50/p99, k), section-filtered queries, recall@1 against exact search. Milvus: one collection,
+    enrolled once and re-indexed per index type (add/s does not depend on it: Milvus indexes sealed
+    segments in the background), searched at each consistency level."""
     import faiss
 
     from index.base import open_store
@@ -371,92 +373,93 @@ def bench_place_stores(args: argparse.Namespace, places: int, kinds: list[str]) 
     database = random_unit(rng, places, args.dim)
     queries = revisit_queries(rng, database, args.queries, args.revisit_noise)
     truth = _exact_top1(database, queries)
-    batch = 64
     server = None
     try:
         for kind in kinds:
-            variants: list[dict] = [{}]
-            if kind == "milvus":
-                if args.milvus_uri is None and server is None:
-                    from index.milvus_local import LocalMilvus
+            with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as data_dir:
+                options: dict = {"data_dir": data_dir}
+                index_types: list[str | None] = [None]
+                if kind == "milvus":
+                    if args.milvus_uri is None and server is None:
+                        from index.milvus_local import LocalMilvus
 
-                    server = LocalMilvus(
-                        tempfile.mkdtemp(prefix="prfusion-bench-milvus-"),
-                        time_tick_ms=args.milvus_time_tick_ms,
-                    )
-                    server.start()
-                uri = args.milvus_uri or server.uri
-                variants = [
-                    {
-                        "uri": uri,
-                        "index_type": t,
-                        "collection_prefix": f"bench{int(time.time())}_{t.lower()}_",
+                        server = LocalMilvus(
+                            tempfile.mkdtemp(prefix="prfusion-bench-milvus-"),
+                            time_tick_ms=args.milvus_time_tick_ms,
+                        )
+                        server.start()
+                    index_types = args.milvus_index.split(",")
+                    options = {
+                        "uri": args.milvus_uri or server.uri,
+                        "index_type": index_types[0],
+                        "collection_prefix": f"bench{int(time.time())}_",
+                        "timeout_s": 120.0,  # a loaded machine: 5 s reads timed out during the 100k enrolment
                     }
-                    for t in args.milvus_index.split(",")
-                ]
-            for options in variants:
-                with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as data_dir:
-                    if kind == "embedded":
-                        options = {"data_dir": data_dir}
-                    yield from _bench_one_store(
-                        args, kind, options, database, queries, truth, batch, PlaceRecord, open_store, faiss
-                    )
+                store = open_store(kind, dim=args.dim, checkpoint_sha256="bench" * 13, **options)
+                try:
+                    add_s = _enrol(store, kind, database, PlaceRecord)
+                    faiss.omp_set_num_threads(1)  # the service setting (index/threads.py)
+                    for index_type in index_types:
+                        yield from _measure_store(args, kind, store, index_type, add_s, queries, truth)
+                finally:
+                    store.close()
     finally:
         if server is not None:
             server.stop()
 
 
-def _bench_one_store(args, kind, options, database, queries, truth, batch, record_type, open_store, faiss):
+def _enrol(store, kind: str, database: np.ndarray, record_type, batch: int = 64) -> float:
     places = len(database)
-    store = open_store(kind, dim=args.dim, checkpoint_sha256="bench" * 13, **options)
-    try:
-        started = time.perf_counter()
-        for start in tqdm(
-            range(0, places, batch), desc=f"{kind} add {places}", unit="batch", file=sys.stderr
-        ):
-            records = [
-                record_type(f"p{i:08d}", f"s{i // 1000}", float(i), 0.0, database[i], f"frame{i}")
-                for i in range(start, min(start + batch, places))
-            ]
-            store.add(records)
-        add_s = time.perf_counter() - started
-        started = time.perf_counter()
-        if kind == "milvus":
-            store.snapshot()  # seal the segments so Milvus builds the index (a fleet map is long sealed)
-            _wait_milvus_indexed(store, places)
-        ready_s = time.perf_counter() - started
-        faiss.omp_set_num_threads(1)  # the service setting (index/threads.py)
-        levels = args.milvus_consistency.split(",") if kind == "milvus" else [None]
-        for level in levels:
-            if level is not None:
-                store.consistency = level
-            found = [store.search(q[None], 1)[0][0].place_id for q in queries]
-            recall = float(np.mean([f == f"p{t:08d}" for f, t in zip(found, truth, strict=True)]))
-            samples = time_single_queries(lambda q: store.search(q, args.k), queries)
-            section_samples = time_single_queries(lambda q: store.search(q, args.k, section="s0"), queries)
-            info = store.info()
-            yield {
-                "index": f"store-{kind}",
-                "places": places,
-                "dim": args.dim,
-                "k": args.k,
-                "add_per_s": round(places / add_s),
-                "add_batch": batch,
-                "search_ms_p50": percentile_ms(samples, 50),
-                "search_ms_p99": percentile_ms(samples, 99),
-                "section_search_ms_p50": percentile_ms(section_samples, 50),
-                "recall_at_1": round(recall, 4),
-                "queries": "revisit",
-                "memory_mb": None,
-                "store_index_type": info.get("index_type"),
-                "store_params": info.get("params"),
-                "consistency": level,
-                "time_tick_ms": args.milvus_time_tick_ms if kind == "milvus" else None,
-                "index_ready_s": round(ready_s, 2),
-                "machine": machine(),
-            }
-    finally:
-        store.close()
+    started = time.perf_counter()
+    for start in tqdm(range(0, places, batch), desc=f"{kind} add {places}", unit="batch", file=sys.stderr):
+        records = [
+            record_type(f"p{i:08d}", f"s{i // 1000}", float(i), 0.0, database[i], f"frame{i}")
+            for i in range(start, min(start + batch, places))
+        ]
+        store.add(records)
+    add_s = time.perf_counter() - started
+    if kind == "milvus":
+        store.snapshot()  # seal the segments so Milvus builds the index (a fleet map is long sealed)
+    return add_s
+
+
+def _measure_store(args, kind, store, index_type, add_s, queries, truth) -> Iterator[dict]:
+    places = args.current_places
+    started = time.perf_counter()
+    if kind == "milvus":
+        if store.info()["index_type"] != index_type:
+            store.change_index(index_type)
+        _wait_milvus_indexed(store, places)
+    ready_s = time.perf_counter() - started
+    levels = args.milvus_consistency.split(",") if kind == "milvus" else [None]
+    for level in levels:
+        if level is not None:
+            store.consistency = level
+        found = [store.search(q[None], 1)[0][0].place_id for q in queries]
+        recall = float(np.mean([f == f"p{t:08d}" for f, t in zip(found, truth, strict=True)]))
+        samples = time_single_queries(lambda q: store.search(q, args.k), queries)
+        section_samples = time_single_queries(lambda q: store.search(q, args.k, section="s0"), queries)
+        info = store.info()
+        yield {
+            "index": f"store-{kind}",
+            "places": places,
+            "dim": args.dim,
+            "k": args.k,
+            "add_per_s": round(places / add_s),
+            "add_batch": 64,
+            "search_ms_p50": percentile_ms(samples, 50),
+            "search_ms_p99": percentile_ms(samples, 99),
+            "section_search_ms_p50": percentile_ms(section_samples, 50),
+            "recall_at_1": round(recall, 4),
+            "queries": "revisit",
+            "memory_mb": None,
+            "store_index_type": info.get("index_type"),
+            "store_params": info.get("params"),
+            "consistency": level,
+            "time_tick_ms": args.milvus_time_tick_ms if kind == "milvus" else None,
+            "index_ready_s": round(ready_s, 2),
+            "machine": machine(),
+        }
 
 
 def _wait_milvus_indexed(store, places: int, timeout: float = 1800.0) -> None:
@@ -501,6 +504,7 @@ def main(args: argparse.Namespace) -> int:
     if args.store:
         try:
             for places in sizes:
+                args.current_places = places
                 for row in bench_place_stores(args, places, args.store.split(",")):
                     emit(row)
         finally:

@@ -143,6 +143,8 @@ class MilvusPlaceStore:
             index_type
         ]
         self._ef_search = int(ef_search)
+        self._hnsw = (int(hnsw_m), int(ef_construction))
+        self._ivf = (int(ivf_nlist), int(ivf_nprobe))
         self._seq_lock = threading.Lock()
         self._last_seq = 0
         self._closed = False
@@ -556,6 +558,47 @@ class MilvusPlaceStore:
             "compaction": state,
             "seconds": round(time.perf_counter() - started, 3),
         }
+
+    def change_index(self, index_type: str, wait_s: float = 1800.0) -> dict:
+        """Replace the collection's vector index (release, drop, create, wait until built, load): how a
+        deployment moves to another PRFUSION_MILVUS_INDEX, which otherwise applies to new collections only.
+        Searches answer 503 meanwhile."""
+        if index_type not in INDEX_TYPES:
+            raise ValueError(f"index_type must be one of {', '.join(INDEX_TYPES)}")
+        started = time.perf_counter()
+        client = self._client
+        self._call("release the collection", client.release_collection, self.collection)
+        for name in self._call("list the indexes", client.list_indexes, self.collection):
+            self._call("drop the index", client.drop_index, self.collection, name)
+        self._index_type = index_type
+        self._index_build = {
+            "FLAT": {},
+            "IVF_FLAT": {"nlist": self._ivf[0]},
+            "HNSW": {"M": self._hnsw[0], "efConstruction": self._hnsw[1]},
+        }[index_type]
+        self._search_params = {"FLAT": {}, "IVF_FLAT": {"nprobe": self._ivf[1]}, "HNSW": {"ef": 0}}[
+            index_type
+        ]
+        params = client.prepare_index_params()
+        params.add_index(
+            field_name="descriptor", index_type=index_type, metric_type="L2", params=self._index_build
+        )
+        self._call("create the index", client.create_index, self.collection, params)
+        deadline = time.monotonic() + wait_s
+        total = self.count_rows_unloaded()
+        while time.monotonic() < deadline:
+            names = self._call("list the indexes", client.list_indexes, self.collection)
+            described = self._call("describe the index", client.describe_index, self.collection, names[0])
+            if int(described.get("indexed_rows", 0)) >= total and described.get("state") == "Finished":
+                break
+            time.sleep(1.0)
+        client.load_collection(self.collection, timeout=wait_s)
+        return {"index_type": index_type, "seconds": round(time.perf_counter() - started, 2)}
+
+    def count_rows_unloaded(self) -> int:
+        """Rows as the collection's statistics count them (flushed segments; works while released)."""
+        stats = self._call("read the statistics", self._client.get_collection_stats, self.collection)
+        return int(stats.get("row_count", 0))
 
     def info(self) -> dict:
         return {
