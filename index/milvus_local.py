@@ -49,6 +49,20 @@ def free_port() -> int:
 _HANDED_OUT: set[int] = set()  # ports this process gave out, not yet bound by the server
 
 
+def _bind_reusing(port: int) -> socket.socket | None:
+    """The milvus package's port check, with SO_REUSEADDR as the server's own listeners use: without it
+    a restart right after a kill -9 fails on the dead server's connections still in TIME_WAIT."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind(("127.0.0.1", port))
+        sock.listen()
+    except OSError:
+        sock.close()
+        return None
+    return sock
+
+
 def unpacked_binary() -> Path:
     """The ``milvus`` binary and its libraries, unpacked once per machine (the package ships them
     lzma-compressed; unpacking takes a minute on a loaded machine, so not once per data directory)."""
@@ -126,6 +140,7 @@ class LocalMilvus:
         )
         # set only when the template is the package's own; point it back at the package's glog.conf
         config.glog_conf_file = str(Path(MilvusServerConfig().template_file).with_name("glog.conf"))
+        config.try_bind_port = _bind_reusing  # a restart finds its own old ports in TIME_WAIT
         config.set("proxy.timeTickInterval", self.time_tick_ms)
         for key, value in self.extra_config.items():
             config.set(key, value)

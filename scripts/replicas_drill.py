@@ -110,9 +110,10 @@ def main() -> int:
     rng = random.Random(args.seed)
     seeds = itertools.count(10_000)
     rows: list[dict] = []
+    run = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
     def emit(row: dict) -> None:
-        row = {"drill": row.pop("drill"), **row, "machine": "2-core CPU (shared, loaded), no GPU"}
+        row = {"drill": row.pop("drill"), **row, "machine": "2-core CPU (shared, loaded), no GPU", "run": run}
         print(json.dumps(row), flush=True)
         rows.append(row)
         if args.out:
