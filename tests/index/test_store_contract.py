@@ -8,6 +8,7 @@ a section filter.
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -270,3 +271,39 @@ def test_milvus_ping_loads_a_released_collection_again(opener):
     store.ping()  # loads it: a replica must not stay unready because an operator released it
     store.ping()
     assert store.count() == 3
+
+
+@pytest.mark.slow
+def test_milvus_keeps_acknowledged_places_across_its_kill_9(tmp_path):
+    """Its own server (the session's must stay up): acknowledged adds survive a SIGKILL of Milvus, the store
+    answers 503-class errors while it is down and serves again after the restart without being reopened."""
+    from index.milvus_local import LocalMilvus
+    from index.types import StorageUnavailableError
+
+    server = LocalMilvus(tmp_path / "milvus", time_tick_ms=20)
+    server.start()
+    try:
+        store = open_store("milvus", dim=DIM, checkpoint_sha256=SHA, uri=server.uri, timeout_s=3.0)
+        records = make_records(40)
+        for start in range(0, 40, 8):
+            store.add(records[start : start + 8])
+        server.kill()
+        with pytest.raises(StorageUnavailableError):
+            store.search(unit_vectors(1, 1), 1)
+        with pytest.raises(StorageUnavailableError):
+            store.ping()
+        server.start()
+        deadline = time.monotonic() + 300
+        while True:
+            try:
+                store.ping()
+                break
+            except StorageUnavailableError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(1)
+        assert store.count() == 40
+        assert set(store.get_many([r.place_id for r in records])) == {r.place_id for r in records}
+        store.close()
+    finally:
+        server.stop()
