@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
-from conftest import DIM, SHA, brute_force, make_records, unit_vectors
+from index_testdata import DIM, SHA, brute_force, make_records, unit_vectors
 
 from index.base import PlaceStoreBackend, open_store
 from index.types import ConflictError, DescriptorMismatchError, StoreError
