@@ -424,13 +424,16 @@ def render_index_stores(bench_dir: Path, run: int) -> str:
     )
     strong = [r for r in rows_in if r["index"] == "store-milvus" and r.get("consistency") == "Strong"]
     if base and strong:
-        best = min(strong, key=lambda r: r["search_ms_p50"])
+        verdicts = [
+            f"{r['store_index_type']}: p50 {r['search_ms_p50'] / base:.1f}× the embedded store's (target 3×: "
+            f"{verdict(r['search_ms_p50'] <= 3 * base)}), recall@1 {fmt(r['recall_at_1'], 3)} (target 0.98: "
+            f"{verdict(r['recall_at_1'] >= 0.98)})"
+            for r in strong
+        ]
         text += (
-            f"\n\nAcceptance at {fmt(best['places'])} places, Milvus at Strong consistency (best index, "
-            f"{best['store_index_type']}): p50 within 3× of the embedded store: "
-            f"{verdict(best['search_ms_p50'] <= 3 * base)} ({best['search_ms_p50'] / base:.1f}×); "
-            f"recall@1 ≥ 0.98: {verdict(min(r['recall_at_1'] for r in strong) >= 0.98)}. "
-            f"Machine: {rows_in[0].get('machine')}."
+            f"\n\nAcceptance at {fmt(strong[0]['places'])} places, Milvus at Strong consistency: "
+            + "; ".join(verdicts)
+            + f". Machine: {rows_in[0].get('machine')}."
         )
     return text
 

@@ -251,8 +251,9 @@ def test_store_blocks_say_whether_milvus_met_the_targets(tmp_path):
     )
     text = bench_report.render_index_stores(tmp_path, -1)
     assert "| milvus | HNSW | Strong, tick 20 ms | 100,000 |" in text
-    assert "p50 within 3× of the embedded store: missed (40.0×)" in text
-    assert "recall@1 ≥ 0.98: met" in text
+    assert (
+        "HNSW: p50 40.0× the embedded store's (target 3×: missed), recall@1 0.990 (target 0.98: met)" in text
+    )
     write_jsonl(
         tmp_path / "http-replicas.jsonl",
         [
