@@ -65,6 +65,7 @@ class Settings(BaseSettings):
     milvus_db: str = ""  # empty: Milvus's "default" database
     milvus_collection_prefix: str = Field("prfusion_", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")
     milvus_consistency: Literal["Strong", "Bounded", "Session", "Eventually"] = "Strong"
+    # HNSW: the one approximate index with recall@1 >= 0.98 at 100k (docs/BENCHMARKS.md, "Place stores")
     milvus_index: Literal["FLAT", "IVF_FLAT", "HNSW"] = "HNSW"
     milvus_timeout_s: float = Field(5.0, gt=0)  # per Milvus call: a dead server is a quick 503, not a hang
 
