@@ -54,6 +54,10 @@ def open_thumbnails(settings):
     """The thumbnail store of ``settings.data_dir``, or None when turned off or it cannot be opened."""
     if not settings.thumbnails:
         return None
+    if settings.store != "embedded":
+        # A file in this replica's data directory would not be shared with the other replicas.
+        log.info("thumbnails are off: they are kept only beside the embedded store")
+        return None
     from index.thumbnails import ThumbnailStore
 
     try:

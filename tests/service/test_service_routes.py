@@ -1,16 +1,36 @@
-"""Every route of API v1 through a real uvicorn server (docs/ARCHITECTURE.md § Contracts)."""
+"""Every route of API v1 through a real uvicorn server (docs/ARCHITECTURE.md § Contracts), once per place
+store: the embedded SQLite + FAISS store and Milvus (the session's real server, tests/conftest.py)."""
 
 from __future__ import annotations
 
 import json
+import uuid
 
 import numpy as np
 import pytest
 
-from client import APIError, frame_payload
+from client import APIError, PRFusionClient, frame_payload
 from sensordata.rigs import SYNTHTOWN_CALIBRATION
+from service.app import create_app
 from tests.helpers.frames import encoded_frame
-from tests.helpers.service import auth, place_count
+from tests.helpers.service import LiveServer, auth, make_settings, place_count
+
+
+@pytest.fixture(scope="module", params=["embedded", "milvus"])
+def live(request, tmp_path_factory, tiny_checkpoint):
+    """The module's server, over each store in turn (overrides the conftest's embedded-only one)."""
+    store: dict = {"store": request.param}
+    if request.param == "milvus":
+        server = request.getfixturevalue("milvus_server")
+        store |= {"milvus_uri": server.uri, "milvus_collection_prefix": f"r{uuid.uuid4().hex[:10]}_"}
+    settings = make_settings(
+        tmp_path_factory.mktemp("var"), tiny_checkpoint, max_body_bytes=4 * 1024 * 1024, **store
+    )
+    server = LiveServer(create_app(settings))
+    server.start(wait_ready=False)
+    PRFusionClient(server.url).wait_ready(timeout=300)  # Milvus may still be starting: generous
+    yield server
+    server.stop()
 
 
 def test_health_and_ready(http):
