@@ -6,7 +6,7 @@ import torch
 from torch import nn
 from torchdiffeq import odeint
 
-from model.layers import MLP, GeM, build_attention, gather_rows, masked_mean
+from model.layers import MLP, GeM, build_attention, gather_rows, masked_mean, rk4_unit_step
 
 
 def strided_indices(n_valid: torch.Tensor, count: int, offset: torch.Tensor) -> torch.Tensor:
@@ -182,6 +182,7 @@ class NeuralDiffusion(nn.Module):
         self.k = k
         self.key_dim = key_dim
         self.solver = solver
+        self.steps = steps
         self.step_size = 1.0 / steps
         self.w_y = nn.Linear(channels, key_dim, bias=False)
         self.w_x = nn.Linear(channels, channels, bias=False)
@@ -206,9 +207,11 @@ class NeuralDiffusion(nn.Module):
         allocation and page faults cost 5x the product (docs/MODEL.md § Speed)."""
         return torch.bmm(self.adjacency(x), x)
 
-    def dynamics(self, t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def dynamics(self, t: torch.Tensor | None, x: torch.Tensor) -> torch.Tensor:
         return self.w_x(self.diffuse(x) - x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.solver == "rk4" and self.steps == 1:
+            return rk4_unit_step(lambda y: self.dynamics(None, y), x)
         t = torch.tensor([0.0, 1.0], dtype=x.dtype, device=x.device)
         return odeint(self.dynamics, x, t, method=self.solver, options={"step_size": self.step_size})[-1]

@@ -15,6 +15,23 @@ from torch import nn
 from torchdiffeq import odeint
 
 
+_ONE_THIRD, _TWO_THIRDS = 1 / 3, 2 / 3  # torchdiffeq's constants (rk_common.py)
+
+
+def rk4_unit_step(dynamics, y0: torch.Tensor) -> torch.Tensor:
+    """y(1) of dy/dt = dynamics(y) from y(0) = y0 by one 3/8-rule RK4 step: ``odeint(..., t=[0, 1],
+    method="rk4", step_size=1)`` written out, bit for bit (dt = 1 multiplies exactly, so it is left out).
+
+    torchdiffeq's fixed-grid loop calls ``.item()`` and asserts on its time tensor, which neither
+    torch.export nor TorchScript can trace; this has only tensor arithmetic.
+    """
+    k1 = dynamics(y0)
+    k2 = dynamics(y0 + k1 * _ONE_THIRD)
+    k3 = dynamics(y0 + (k2 - k1 * _ONE_THIRD))
+    k4 = dynamics(y0 + (k1 - k2 + k3))
+    return y0 + (k1 + 3 * (k2 + k3) + k4) * 0.125
+
+
 def gem(x: torch.Tensor, p: torch.Tensor | float, mask: torch.Tensor | None = None, eps: float = 1e-6):
     """Generalised mean over dim -2: (mean_i clamp(x_i, eps)^p)^(1/p); ``mask`` (…×N) drops tokens."""
     powered = x.clamp(min=eps).pow(p)
@@ -81,7 +98,7 @@ class _MetricDynamics(nn.Module):
         nn.init.normal_(self.w_g.weight, std=0.5 / math.sqrt(channels))
         self.activation = torch.relu if activation == "relu" else (lambda t: t)
 
-    def forward(self, t: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    def forward(self, t: torch.Tensor | None, g: torch.Tensor) -> torch.Tensor:
         return self.activation(self.w_g(g))
 
 
@@ -98,6 +115,7 @@ class ManifoldMetric(nn.Module):
         super().__init__()
         self.kind = kind
         self.solver = solver
+        self.steps = steps
         self.step_size = 1.0 / steps
         if kind in ("ode", "direct"):
             self.dynamics = _MetricDynamics(channels, activation)
@@ -107,6 +125,8 @@ class ManifoldMetric(nn.Module):
             return torch.ones_like(x)
         if self.kind == "direct":
             return self.dynamics.w_g(x)
+        if self.solver == "rk4" and self.steps == 1:
+            return rk4_unit_step(lambda g: self.dynamics(None, g), x)
         t = torch.tensor([0.0, 1.0], dtype=x.dtype, device=x.device)
         return odeint(self.dynamics, x, t, method=self.solver, options={"step_size": self.step_size})[-1]
 
