@@ -115,6 +115,8 @@ class LocalFusion(nn.Module):
         self.register_buffer("cell_window", cell_window, persistent=False)
         self.register_buffer("pixel_index", pixel_index, persistent=False)
         self.register_buffer("pixel_valid", pixel_valid, persistent=False)
+        # Row of each feature-grid cell in the flattened windows×pixels attention output.
+        self.register_buffer("cell_slot", cell_window * self.pixels_per_window + slot, persistent=False)
         self.norm_2d = nn.LayerNorm(channels)
         self.norm_3d = nn.LayerNorm(channels)
         self.attention = build_attention(channels, attention_cfg)
@@ -127,28 +129,35 @@ class LocalFusion(nn.Module):
         return torch.where((token_cell >= 0) & mask3d, win, torch.full_like(win, -1))
 
     def forward(self, f2d, f3d, token_cell, mask3d, has_calib):
+        """Tokens are grouped by window with gathers only (no nonzero, bincount, stable sort or branch on
+        the data, no scatter of float rows), so the graph exports to ONNX; the values are those of the
+        earlier scatter formulation bit for bit (the same rows reach the same slots)."""
         b, n, c = f3d.shape
         p = self.pixels_per_window
         window = self.window_of_tokens(token_cell, mask3d)
-        seen = (window >= 0) & has_calib[:, None]
-        flat_pos = torch.nonzero(seen.reshape(-1), as_tuple=True)[0]
-        batch_of = flat_pos // n
-        keys = batch_of * self.n_windows + window.reshape(-1)[flat_pos]
-        keys, order = torch.sort(keys, stable=True)
-        flat_pos = flat_pos[order]
-        counts = torch.bincount(keys, minlength=b * self.n_windows)
-        per_window = max(int(counts.max()) if len(keys) else 0, 1)
+        seen = ((window >= 0) & has_calib[:, None]).reshape(-1)
+        n_keys = b * self.n_windows
+        position = torch.arange(b * n, device=f3d.device)
+        # Key of each token: its (frame, window), or n_keys (a bin after all windows) when unseen.
+        keys = torch.where(seen, (position // n) * self.n_windows + window.reshape(-1), n_keys)
+        # Sorting key * (b·n) + position (unique) orders like a stable sort of the keys.
+        order = torch.argsort(keys * (b * n) + position)
+        counts = torch.zeros(n_keys + 1, dtype=torch.long, device=f3d.device).scatter_add_(
+            0, keys, torch.ones_like(keys)
+        )
+        per_window = int(counts[:n_keys].max().clamp(min=1))
         starts = torch.cumsum(counts, 0) - counts
-        slots = keys * per_window + (torch.arange(len(keys), device=keys.device) - starts[keys])
+        rank = torch.empty_like(order).scatter_(0, order, position)  # position of each token in `order`
+        slot_of_token = keys * per_window + (rank - starts[keys])  # row in the padded windows, if seen
 
         att = self.attention
         x2 = att.project(self.norm_2d(f2d))  # B×hw×3c, each token projected once
         x3 = att.project(self.norm_3d(f3d)).reshape(b * n, -1)
         width = x3.shape[-1]
-        points_in = x3.new_zeros(b * self.n_windows * per_window, width)
-        points_in[slots] = x3[flat_pos]
-        points_mask = torch.zeros(b * self.n_windows * per_window, dtype=torch.bool, device=f3d.device)
-        points_mask[slots] = True
+        in_window = torch.arange(per_window, device=f3d.device)
+        points_mask = in_window[None, :] < counts[:n_keys, None]  # (B·windows)×per_window
+        source = (starts[:n_keys, None] + in_window[None, :]).clamp(max=b * n - 1)
+        points_in = torch.where(points_mask[..., None], x3[order[source]], x3.new_zeros(()))
         pixels_in = x2[:, self.pixel_index.reshape(-1)].view(b, self.n_windows, p, width)
         tokens = torch.cat([pixels_in, points_in.view(b, self.n_windows, per_window, width)], dim=2)
         mask = torch.cat(
@@ -160,13 +169,12 @@ class LocalFusion(nn.Module):
         )
         out = att.attend(tokens, mask)
 
-        valid = self.pixel_valid.reshape(-1)
-        mixed_2d = torch.zeros_like(f2d)
-        mixed_2d[:, self.pixel_index.reshape(-1)[valid]] = out[:, :, :p].reshape(b, -1, c)[:, valid]
-        mixed_3d = f3d.new_zeros(b * n, c)
-        mixed_3d[flat_pos] = out[:, :, p:].reshape(-1, c)[slots]
+        mixed_2d = out[:, :, :p].reshape(b, -1, c)[:, self.cell_slot]
+        out_points = out[:, :, p:].reshape(-1, c)
+        gathered = out_points[torch.where(seen, slot_of_token, 0)]
+        mixed_3d = torch.where(seen[:, None], gathered, gathered.new_zeros(()))
         delta_2d = att.out(mixed_2d)
-        delta_3d = att.out(mixed_3d).view(b, n, c) * seen.unsqueeze(-1)
+        delta_3d = att.out(mixed_3d).view(b, n, c) * seen.view(b, n, 1)
         new_2d = self.mlp_2d(f2d + delta_2d)
         new_3d = self.mlp_3d(f3d + delta_3d) * mask3d.unsqueeze(-1)
         keep = has_calib[:, None, None]
