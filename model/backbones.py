@@ -44,10 +44,29 @@ class ImageBackbone(nn.Module):
         return fmap.flatten(2).transpose(1, 2).contiguous(), (h, w)
 
 
-def scatter_mean(values: torch.Tensor, index: torch.Tensor, size: int) -> torch.Tensor:
-    """Mean of ``values`` rows grouped by ``index`` into ``size`` rows (empty rows stay 0)."""
-    sums = values.new_zeros((size, values.shape[1])).index_add_(0, index, values)
-    counts = values.new_zeros(size).index_add_(0, index, values.new_ones(len(index)))
+def scatter_mean(
+    values: torch.Tensor, index: torch.Tensor, size: int, segments: bool = False
+) -> torch.Tensor:
+    """Mean of ``values`` rows grouped by ``index`` into ``size`` rows (empty rows stay 0).
+
+    ``segments``: ``index`` is non-decreasing (preprocessing orders points by voxel, voxels by token), so
+    each group is one run summed as a difference of float64 prefix sums (within 1 ulp of float32). The
+    exported graph uses it: ``index_add_`` exports as ScatterND(reduction=add), which onnxruntime's CPU
+    kernel sums wrongly on 2 threads when indices repeat. Eager keeps ``index_add_`` (the shipped
+    descriptors bit for bit).
+    """
+    counts_long = torch.zeros(size, dtype=torch.long, device=index.device).scatter_add_(
+        0, index, torch.ones_like(index)
+    )
+    counts = counts_long.to(values.dtype)
+    if segments:
+        ends = torch.cumsum(counts_long, 0)
+        prefix = torch.cat(
+            [values.new_zeros((1, values.shape[1]), dtype=torch.float64), torch.cumsum(values.double(), 0)]
+        )
+        sums = (prefix[ends] - prefix[ends - counts_long]).to(values.dtype)
+    else:
+        sums = values.new_zeros((size, values.shape[1])).index_add_(0, index, values)
     return sums / counts.clamp(min=1.0).unsqueeze(1)
 
 
@@ -98,13 +117,15 @@ class PointBackbone(nn.Module):
         )
         self.layers = nn.ModuleList(MessagePassing(channels) for _ in range(message_layers))
         self.norm = nn.LayerNorm(channels)
+        # True while exporting (model/export.py): sums as segments of the sorted indices (scatter_mean).
+        self.segment_sums = False
 
     def forward(self, batch: Batch) -> torch.Tensor:
         b, n = batch.token_mask.shape
         point = self.point_mlp(batch.point_feats)
-        voxel = scatter_mean(point, batch.point_voxel, batch.voxel_feats.shape[0])
+        voxel = scatter_mean(point, batch.point_voxel, batch.voxel_feats.shape[0], self.segment_sums)
         voxel = self.voxel_mlp(torch.cat([voxel, batch.voxel_feats], dim=1))
-        token = scatter_mean(voxel, batch.voxel_token, b * n).view(b, n, -1)
+        token = scatter_mean(voxel, batch.voxel_token, b * n, self.segment_sums).view(b, n, -1)
         h = self.token_mlp(torch.cat([token, batch.token_feats], dim=-1))
         if self.layers:
             knn = knn_indices(batch.token_xyz, batch.token_mask, self.knn)

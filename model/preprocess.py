@@ -190,6 +190,11 @@ def preprocess_points(points: np.ndarray, cfg: PreprocessConfig) -> FramePoints:
     voxel_token = voxel_rows[:, 0]
     voxel_xyz = _segment_mean(xyz, point_voxel, len(voxel_rows), voxel_counts)
 
+    # Points grouped by voxel (stable: canonical order kept inside a voxel), so each voxel's points are
+    # one contiguous run: the exported graph sums them as segments (model/backbones.py scatter_mean).
+    by_voxel = np.argsort(point_voxel, kind="stable")
+    pts, xyz, point_voxel = pts[by_voxel], xyz[by_voxel], point_voxel[by_voxel]
+
     rng = np.linalg.norm(xyz, axis=1)
     point_feats = np.concatenate(
         [
