@@ -10,10 +10,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
-import numpy as np
 import torch
 
-from model.preprocess import PreparedFrame
+from model.preprocess import PreparedFrame, collate_arrays
 
 
 @dataclass
@@ -38,35 +37,5 @@ class Batch:
 
 
 def collate(frames: Sequence[PreparedFrame]) -> Batch:
-    if not frames:
-        raise ValueError("cannot collate an empty list of frames")
-    n_max = max(len(f.points.token_xyz) for f in frames)
-    b = len(frames)
-    token_xyz = np.zeros((b, n_max, 3), np.float32)
-    token_feats = np.zeros((b, n_max, 4), np.float32)
-    token_mask = np.zeros((b, n_max), bool)
-    token_cell = np.full((b, n_max), -1, np.int64)
-    point_voxel, voxel_token = [], []
-    voxel_offset = 0
-    for i, frame in enumerate(frames):
-        p = frame.points
-        n = len(p.token_xyz)
-        token_xyz[i, :n] = p.token_xyz
-        token_feats[i, :n] = p.token_feats
-        token_mask[i, :n] = True
-        token_cell[i, :n] = frame.token_cell
-        point_voxel.append(p.point_voxel + voxel_offset)
-        voxel_token.append(p.voxel_token + i * n_max)
-        voxel_offset += len(p.voxel_feats)
-    return Batch(
-        images=torch.from_numpy(np.stack([f.image for f in frames])),
-        point_feats=torch.from_numpy(np.concatenate([f.points.point_feats for f in frames])),
-        point_voxel=torch.from_numpy(np.concatenate(point_voxel)),
-        voxel_feats=torch.from_numpy(np.concatenate([f.points.voxel_feats for f in frames])),
-        voxel_token=torch.from_numpy(np.concatenate(voxel_token)),
-        token_xyz=torch.from_numpy(token_xyz),
-        token_feats=torch.from_numpy(token_feats),
-        token_mask=torch.from_numpy(token_mask),
-        token_cell=torch.from_numpy(token_cell),
-        has_calib=torch.tensor([f.has_calib for f in frames], dtype=torch.bool),
-    )
+    """The numpy batch of ``collate_arrays`` (shared with the on-board extractor) as tensors."""
+    return Batch(**{name: torch.from_numpy(array) for name, array in collate_arrays(frames).items()})

@@ -14,8 +14,7 @@ import torch
 from torch import nn
 from torchdiffeq import odeint
 
-
-_ONE_THIRD, _TWO_THIRDS = 1 / 3, 2 / 3  # torchdiffeq's constants (rk_common.py)
+_ONE_THIRD = 1 / 3  # torchdiffeq's constant (rk_common.py)
 
 
 def rk4_unit_step(dynamics, y0: torch.Tensor) -> torch.Tensor:

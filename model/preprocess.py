@@ -8,6 +8,7 @@ points -> 1 m voxels (per-voxel PointNet) -> coarser token voxels (F3D tokens, e
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -252,3 +253,44 @@ def prepare_frame(
         token_cell=project_tokens(frame_points.token_xyz, calib, cfg),
         has_calib=calib is not None,
     )
+
+
+def collate_arrays(frames: Sequence[PreparedFrame]) -> dict[str, np.ndarray]:
+    """Prepared frames as one padded batch of numpy arrays, keyed like ``model.batch.Batch``'s fields.
+
+    Points and voxels are ragged, so they are concatenated with global indices (both stay
+    non-decreasing, which the exported graph's segment sums need); 3D tokens are padded to the largest
+    frame with a mask. Torch-free, so the on-board extractor (onboard/) feeds the ONNX graph with it.
+    """
+    if not frames:
+        raise ValueError("cannot collate an empty list of frames")
+    n_max = max(len(f.points.token_xyz) for f in frames)
+    b = len(frames)
+    token_xyz = np.zeros((b, n_max, 3), np.float32)
+    token_feats = np.zeros((b, n_max, 4), np.float32)
+    token_mask = np.zeros((b, n_max), bool)
+    token_cell = np.full((b, n_max), -1, np.int64)
+    point_voxel, voxel_token = [], []
+    voxel_offset = 0
+    for i, frame in enumerate(frames):
+        p = frame.points
+        n = len(p.token_xyz)
+        token_xyz[i, :n] = p.token_xyz
+        token_feats[i, :n] = p.token_feats
+        token_mask[i, :n] = True
+        token_cell[i, :n] = frame.token_cell
+        point_voxel.append(p.point_voxel + voxel_offset)
+        voxel_token.append(p.voxel_token + i * n_max)
+        voxel_offset += len(p.voxel_feats)
+    return {
+        "images": np.stack([f.image for f in frames]),
+        "point_feats": np.concatenate([f.points.point_feats for f in frames]),
+        "point_voxel": np.concatenate(point_voxel),
+        "voxel_feats": np.concatenate([f.points.voxel_feats for f in frames]),
+        "voxel_token": np.concatenate(voxel_token),
+        "token_xyz": token_xyz,
+        "token_feats": token_feats,
+        "token_mask": token_mask,
+        "token_cell": token_cell,
+        "has_calib": np.array([f.has_calib for f in frames], dtype=bool),
+    }
