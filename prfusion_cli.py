@@ -13,6 +13,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("service.cli", "run the HTTP place-recognition service"),
     "eval": ("evaluation.cli", "evaluate a running service on a dataset over HTTP"),
     "bench": ("evaluation.bench", "benchmarks: model | index | http; report rewrites docs/BENCHMARKS.md"),
+    "export": ("service.export", "export a checkpoint for vehicles: onnx -> model.onnx + preprocess.json"),
     "soak": ("service.soak", "long load + crash run against a real server; prints figures, writes JSON"),
 }
 
