@@ -16,6 +16,9 @@ import numpy as np
 
 from model.geometry import Calibration, project_points
 
+# Points tried against a rig to see whether any projects into the image (fit_rig).
+_PROJECTION_SAMPLE = 20_000
+
 
 @dataclass(frozen=True)
 class PreprocessConfig:
@@ -240,6 +243,26 @@ def project_tokens(token_xyz: np.ndarray, calib: Calibration | None, cfg: Prepro
     cells = np.full(len(token_xyz), -1, dtype=np.int64)
     cells[seen] = (row[seen] * cols + col[seen]).astype(np.int64)
     return cells
+
+
+def fit_rig(calib: Calibration, image: np.ndarray, points: np.ndarray) -> tuple[Calibration | None, str]:
+    """The rig adapted to the frame's image size, or None (with the reason) when it cannot be used.
+
+    Shared by the service (service/frames.py) and the on-board extractor, so both hand the network the
+    same rig for the same frame.
+    """
+    height, width = image.shape[:2]
+    k = calib.intrinsics
+    if (width, height) != (k.width, k.height):
+        sx, sy = width / k.width, height / k.height
+        if abs(sx - sy) > 0.01 * max(sx, sy):
+            return None, f"image {width}x{height} does not match the rig's {k.width}x{k.height} aspect ratio"
+        calib = Calibration(k.scaled(sx, sy), calib.T_cam_lidar)
+    xyz = points[:: max(1, len(points) // _PROJECTION_SAMPLE), :3]
+    _uv, _depth, valid = project_points(xyz, calib)
+    if not np.any(valid):
+        return None, "no LiDAR point projects into the image with this rig"
+    return calib, ""
 
 
 def prepare_frame(

@@ -12,18 +12,17 @@ from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import TypeVar
 
-import numpy as np
 from fastapi import UploadFile
 from pydantic import BaseModel, ValidationError
 
-from model.geometry import Calibration, project_points
+from model.geometry import Calibration
+from model.preprocess import fit_rig
 from service.decode import DecodedFrame, Limits, decode_frame
 from service.problems import Problem
 from synth.rig import SYNTHTOWN_CALIBRATION
 
 M = TypeVar("M", bound=BaseModel)
 DEFAULT_RIG_ID = "default"
-_PROJECTION_SAMPLE = 20_000
 
 
 def parse_meta(text: str | None, model: type[M], what: str = "meta") -> M:
@@ -104,18 +103,7 @@ def rig_calibration(rig_id: str | None, stored: dict | None) -> Calibration:
 
 def fit_calibration(calib: Calibration, frame: DecodedFrame) -> tuple[Calibration | None, str]:
     """The rig adapted to the uploaded image size, or None (with the reason) when it cannot be used."""
-    height, width = frame.image.shape[:2]
-    k = calib.intrinsics
-    if (width, height) != (k.width, k.height):
-        sx, sy = width / k.width, height / k.height
-        if abs(sx - sy) > 0.01 * max(sx, sy):
-            return None, f"image {width}x{height} does not match the rig's {k.width}x{k.height} aspect ratio"
-        calib = Calibration(k.scaled(sx, sy), calib.T_cam_lidar)
-    xyz = frame.points[:: max(1, len(frame.points) // _PROJECTION_SAMPLE), :3]
-    _uv, _depth, valid = project_points(xyz, calib)
-    if not np.any(valid):
-        return None, "no LiDAR point projects into the image with this rig"
-    return calib, ""
+    return fit_rig(calib, frame.image, frame.points)
 
 
 def choose_rig(

@@ -1,0 +1,71 @@
+"""The vehicle-side extractor: a frame in, the model's descriptor out, through onnxruntime."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from model.geometry import Calibration
+from model.preprocess import PreparedFrame, PreprocessConfig, collate_arrays, fit_rig, prepare_frame
+
+PREPROCESS_FORMAT = "prfusion-onnx-preprocess/1"  # model/export.py writes it
+_BLANK_IMAGE = np.zeros((8, 8, 3), np.uint8)  # as model/embedder.py: unused modalities get a stand-in
+_NO_POINTS = np.zeros((0, 4), np.float32)
+
+
+class Extractor:
+    """One exported checkpoint (a ``prfusion export onnx`` directory) on onnxruntime's CPU provider.
+
+    ``threads``: onnxruntime intra-op threads (None: its default, one per core). Runs are sequential and
+    deterministic: the same frame gives the same bytes every time.
+    """
+
+    def __init__(self, directory: str | Path, threads: int | None = None):
+        self.directory = Path(directory)
+        self.spec = json.loads((self.directory / "preprocess.json").read_text())
+        if self.spec.get("format") != PREPROCESS_FORMAT:
+            raise ValueError(f"{self.directory}: preprocess.json is not {PREPROCESS_FORMAT!r}")
+        self.config = PreprocessConfig.from_dict(self.spec["preprocess"])
+        self.rig = Calibration.from_dict(self.spec["rig"]) if self.spec["rig"] else None
+        self.variant: str = self.spec["variant"]
+        self.checkpoint_sha256: str = self.spec["checkpoint_sha256"]
+        self.descriptor_dim: int = int(self.spec["descriptor"]["dim"])
+        options = ort.SessionOptions()
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.inter_op_num_threads = 1
+        if threads is not None:
+            options.intra_op_num_threads = threads
+        self.session = ort.InferenceSession(
+            str(self.directory / self.spec["onnx"]["file"]), options, providers=["CPUExecutionProvider"]
+        )
+        self._input_names = {i.name for i in self.session.get_inputs()}
+
+    def rig_for(self, image_rgb: np.ndarray, points_xyzi: np.ndarray) -> Calibration | None:
+        """The rig the network gets for this frame: the exported rig fitted to the image (None: no LFM),
+        as the service chooses it for rig_id "default" (model.preprocess.fit_rig)."""
+        if self.rig is None or not self.spec["uses_calibration"]:
+            return None
+        return fit_rig(self.rig, np.asarray(image_rgb), np.asarray(points_xyzi))[0]
+
+    def prepare(self, image_rgb: np.ndarray, points_xyzi: np.ndarray) -> PreparedFrame:
+        """The server's preprocessing of one frame (model/preprocess.py), unused modalities blanked."""
+        calib = self.rig_for(image_rgb, points_xyzi)
+        image = image_rgb if self.spec["uses_images"] else _BLANK_IMAGE
+        points = points_xyzi if self.spec["uses_points"] else _NO_POINTS
+        return prepare_frame(image, points, calib, self.config)
+
+    def run(self, frames: list[PreparedFrame]) -> np.ndarray:
+        """B×dim float32 descriptors of prepared frames, in one graph run."""
+        feeds = {k: v for k, v in collate_arrays(frames).items() if k in self._input_names}
+        return self.session.run(None, feeds)[0]
+
+    def descriptor(self, image_rgb: np.ndarray, points_xyzi: np.ndarray) -> np.ndarray:
+        """The descriptor (dim float32) of one frame: H×W×3 uint8 RGB, N×4 (or N×3) LiDAR points."""
+        return self.run([self.prepare(image_rgb, points_xyzi)])[0]
+
+    def descriptors(self, images: list[np.ndarray], points: list[np.ndarray]) -> np.ndarray:
+        """Several frames in one batch (B×dim)."""
+        return self.run([self.prepare(i, p) for i, p in zip(images, points, strict=True)])
