@@ -241,10 +241,19 @@ class PRFusionClient:
     def query_descriptor(
         self, descriptor: Sequence[float] | np.ndarray, k: int = 5, section: str | None = None
     ) -> dict[str, Any]:
-        body: dict[str, Any] = {"descriptor": [float(v) for v in np.asarray(descriptor).ravel()], "k": k}
-        if section is not None:
-            body["section"] = section
-        return self._json("POST", "/v1/query/descriptor", json=body)
+        return self._json("POST", "/v1/query/descriptor", **descriptor_request(descriptor, k, section))
+
+    def query_on_board(
+        self,
+        extractor: Any,
+        image: np.ndarray,
+        points: np.ndarray,
+        k: int = 5,
+        section: str | None = None,
+    ) -> dict[str, Any]:
+        """Query by a descriptor computed here with ``extractor`` (an ``onboard.Extractor``): the request
+        carries the descriptor (~4 kB of JSON for 384 floats) instead of the frame (~630 kB)."""
+        return self.query_descriptor(extractor.descriptor(image, points), k, section)
 
     def descriptor(self, image: ImageInput, points: PointsInput, rig_id: str | None = None) -> np.ndarray:
         meta = {"rig_id": rig_id} if rig_id else {}
@@ -252,6 +261,20 @@ class PRFusionClient:
         return np.asarray(answer["descriptor"], dtype=np.float32)
 
     descriptors = descriptor  # the route's name
+
+
+def descriptor_request(
+    descriptor: Sequence[float] | np.ndarray, k: int, section: str | None
+) -> dict[str, Any]:
+    """The /v1/query/descriptor request (httpx keyword arguments). Each float32 is written as its
+    shortest decimal that reads back as the same float32 (numpy's repr), not as a 17-digit double:
+    about half the bytes, the same values on the server."""
+    values = np.asarray(descriptor, dtype=np.float32).ravel()
+    text = ", ".join(str(v) for v in values)
+    body = f'{{"descriptor": [{text}], "k": {int(k)}'
+    if section is not None:
+        body += f', "section": {json.dumps(section)}'
+    return {"content": (body + "}").encode(), "headers": {"Content-Type": "application/json"}}
 
 
 def _replace(replace: bool) -> dict[str, str]:
@@ -351,7 +374,4 @@ class AsyncPRFusionClient:
     async def query_descriptor(
         self, descriptor: Sequence[float] | np.ndarray, k: int = 5, section: str | None = None
     ) -> dict[str, Any]:
-        body: dict[str, Any] = {"descriptor": [float(v) for v in np.asarray(descriptor).ravel()], "k": k}
-        if section is not None:
-            body["section"] = section
-        return await self._json("POST", "/v1/query/descriptor", json=body)
+        return await self._json("POST", "/v1/query/descriptor", **descriptor_request(descriptor, k, section))
