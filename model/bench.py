@@ -93,6 +93,68 @@ def _measure(variant: str, frames, threads: int, repeats: int, queue) -> None:
     queue.put(result)
 
 
+def _measure_runtime(variant: str, onnx_dir: str, runtime: str, threads: int, frames, repeats: int, queue):
+    """One (runtime, threads) cell of ``--runtime``: frames/s at batch 1, 8, 16 with and without
+    preprocessing, the shipped checkpoint's weights (the ONNX graph is exported from them)."""
+    from model.checkpoint import CHECKPOINT_DIR
+    from synth.rig import SYNTHTOWN_CALIBRATION
+
+    if runtime == "torch":
+        import torch
+
+        torch.set_num_threads(threads)
+        from model.embedder import Embedder
+
+        embedder = Embedder.load(CHECKPOINT_DIR / f"{variant}.pt")
+
+        def prepare(image, points):
+            return embedder.prepare(image, points, SYNTHTOWN_CALIBRATION)
+
+        def network(prepared):
+            embedder.max_batch = len(prepared)
+            return embedder.embed_prepared(prepared)
+    else:
+        from onboard import Extractor
+
+        extractor = Extractor(onnx_dir, threads=threads)
+        prepare, network = extractor.prepare, extractor.run
+    n = 16 * repeats
+    result: dict = {"variant": variant, "runtime": runtime, "threads": threads, "frames": n}
+    network([prepare(*frames[0]), prepare(*frames[1])])  # warm-up
+    for batch in (1, 8, 16):
+        start = time.perf_counter()
+        for first in range(0, n, batch):
+            network([prepare(*f) for f in frames[first : first + batch]])
+        result[f"fps_b{batch}"] = round(n / (time.perf_counter() - start), 2)
+        prepared = [prepare(*f) for f in frames[:n]]
+        start = time.perf_counter()
+        for first in range(0, n, batch):
+            network(prepared[first : first + batch])
+        result[f"network_fps_b{batch}"] = round(n / (time.perf_counter() - start), 2)
+    result["peak_rss_mib"] = round(_rss_mib(), 1)
+    queue.put(result)
+
+
+def run_runtime_bench(variants, frames, runtimes, threads_list, repeats: int, onnx_root: Path) -> list[dict]:
+    """Every (variant, runtime, threads) in its own child process, interleaved so that load changes on
+    a shared machine hit every runtime alike."""
+    ctx = mp.get_context("spawn")
+    results = []
+    for variant in variants:
+        onnx_dir = onnx_root / variant
+        if "onnx" in runtimes and not (onnx_dir / "preprocess.json").is_file():
+            raise SystemExit(f"{onnx_dir} is missing: prfusion export onnx --checkpoint ... --out {onnx_dir}")
+        for threads in threads_list:
+            for runtime in runtimes:
+                queue = ctx.Queue()
+                args = (variant, str(onnx_dir), runtime, threads, frames, repeats, queue)
+                proc = ctx.Process(target=_measure_runtime, args=args)
+                proc.start()
+                results.append(queue.get())
+                proc.join()
+    return results
+
+
 def run_bench(variants, frames, threads: int, repeats: int) -> list[dict]:
     ctx = mp.get_context("spawn")
     results = []
@@ -125,6 +187,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dataset", type=Path, help="SynthTown directory to take frames from")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3, help="batches of 16 timed per variant")
+    parser.add_argument(
+        "--runtime",
+        help="compare runtimes side by side (torch,onnx) on the shipped checkpoints at 1 and 2 threads "
+        "and batch 1, 8, 16 instead of the per-variant table; onnx needs --onnx-root/<variant>",
+    )
+    parser.add_argument("--onnx-root", type=Path, default=Path("var/onnx"), help="prfusion export onnx dirs")
 
 
 def _default_dataset() -> Path | None:
@@ -137,6 +205,8 @@ def _default_dataset() -> Path | None:
 
 def main(args: argparse.Namespace) -> int:
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if args.runtime and args.variants == ",".join(VARIANTS):
+        variants = ["prfusion++"]  # --runtime measures shipped checkpoints; the served one by default
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
@@ -146,6 +216,8 @@ def main(args: argparse.Namespace) -> int:
     if len(frames) < n:
         frames = (frames * (n // len(frames) + 1))[:n]
     load_before = os.getloadavg()[0]
+    if args.runtime:
+        return _runtime_main(args, variants, frames, dataset, load_before)
     results = run_bench(variants, frames, args.threads, args.repeats)
     report = {
         "bench": "model",
@@ -175,4 +247,30 @@ def main(args: argparse.Namespace) -> int:
         f"model bench: {len(results)} variants, {report['machine']}, {args.threads} threads, "
         f"load average {report['load_average_1m_before']} -> {report['load_average_1m_after']} (shared)"
     )
+    return 0
+
+
+def _runtime_main(args: argparse.Namespace, variants, frames, dataset, load_before: float) -> int:
+    runtimes = [r.strip() for r in args.runtime.split(",") if r.strip()]
+    if set(runtimes) - {"torch", "onnx"}:
+        raise SystemExit(f"unknown runtimes {runtimes}; known: torch, onnx")
+    results = run_runtime_bench(variants, frames, runtimes, (1, 2), args.repeats, args.onnx_root)
+    report = {
+        "bench": "model-runtime",
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "machine": f"{platform.machine()}, {mp.cpu_count()} CPU cores, no GPU used",
+        "load_average_1m_before": round(load_before, 2),
+        "load_average_1m_after": round(os.getloadavg()[0], 2),
+        "frames": str(dataset) if dataset else "synthetic 320x240 + 30k points",
+        "results": results,
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    cols = ("fps_b1", "fps_b8", "fps_b16", "network_fps_b1", "network_fps_b8", "network_fps_b16")
+    print(f"{'variant':12s} {'runtime':8s} {'thr':>3s} " + " ".join(f"{c:>15s}" for c in cols))
+    for r in results:
+        row = " ".join(f"{r[c]:15.1f}" for c in cols)
+        print(f"{r['variant']:12s} {r['runtime']:8s} {r['threads']:3d} {row}")
+    print(f"load average {report['load_average_1m_before']} -> {report['load_average_1m_after']} (shared)")
     return 0
