@@ -106,8 +106,14 @@ def recorded(entry: dict) -> str:
 # ---- renderers -----------------------------------------------------------------------------------
 
 
+def model_runs(bench_dir: Path, bench: str = "model") -> list[dict]:
+    """model.jsonl records of one kind: the per-variant table ("model", also records without the key)
+    or the runtime comparison of `prfusion bench model --runtime` ("model-runtime")."""
+    return [r for r in read_jsonl(bench_dir / "model.jsonl") if r.get("bench", "model") == bench]
+
+
 def render_model(bench_dir: Path, run: int) -> str:
-    report = pick(read_jsonl(bench_dir / "model.jsonl"), run, "model.jsonl")
+    report = pick(model_runs(bench_dir), run, "model.jsonl")
     rows = [
         [
             r["variant"],
@@ -148,7 +154,7 @@ def render_model(bench_dir: Path, run: int) -> str:
 
 def render_runtime(bench_dir: Path, run: int) -> str:
     """The paper's Table "Runtime" next to ours: late fusion, PRFusion, PRFusion++."""
-    report = pick(read_jsonl(bench_dir / "model.jsonl"), run, "model.jsonl")
+    report = pick(model_runs(bench_dir), run, "model.jsonl")
     by_variant = {r["variant"]: r for r in report["results"]}
     rows = [
         [
@@ -169,6 +175,31 @@ def render_runtime(bench_dir: Path, run: int) -> str:
         f"{report['load_average_1m_before']} → {report['load_average_1m_after']}.{recorded(report)}\n\n"
         + table(header, rows)
     )
+
+
+def render_model_runtime(bench_dir: Path, run: int) -> str:
+    """eager torch against onnxruntime, side by side in one run (`prfusion bench model --runtime`)."""
+    report = pick(model_runs(bench_dir, "model-runtime"), run, "model.jsonl (model-runtime)")
+    cols = ("fps_b1", "fps_b8", "fps_b16", "network_fps_b1", "network_fps_b8", "network_fps_b16")
+    rows = [[r["variant"], r["runtime"], r["threads"], *(fmt(r[c]) for c in cols)] for r in report["results"]]
+    header = ["variant", "runtime", "threads", "frames/s b1", "frames/s b8", "frames/s b16"]
+    header += ["network-only b1", "network-only b8", "network-only b16"]
+    by_key = {(r["variant"], r["runtime"], r["threads"]): r for r in report["results"]}
+    ratios = [
+        f"{v} {t} thread(s) batch {b}: {by_key[(v, 'onnx', t)][f'fps_b{b}'] / r[f'fps_b{b}']:.2f}"
+        for (v, runtime, t), r in by_key.items()
+        if runtime == "torch" and (v, "onnx", t) in by_key
+        for b in (1, 8, 16)
+    ]
+    lines = [
+        f"Machine: {report['machine']}, 1-minute load average {report['load_average_1m_before']} before / "
+        f"{report['load_average_1m_after']} after; frames: `{report['frames']}`.{recorded(report)}",
+        "",
+        table(header, rows),
+    ]
+    if ratios:
+        lines += ["", "onnx / torch frames/s, preprocessing included: " + "; ".join(ratios) + "."]
+    return "\n".join(lines)
 
 
 def render_http(bench_dir: Path, run: int) -> str:
@@ -376,6 +407,7 @@ def render_index_hnsw(bench_dir: Path, run: int) -> str:
 RENDERERS: dict[str, Callable[[Path, int], str]] = {
     "model": render_model,
     "runtime": render_runtime,
+    "model-runtime": render_model_runtime,
     "http": render_http,
     "index": render_index,
     "index-ivf": render_index_ivf,
