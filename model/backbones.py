@@ -55,18 +55,19 @@ def scatter_mean(
     kernel sums wrongly on 2 threads when indices repeat. Eager keeps ``index_add_`` (the shipped
     descriptors bit for bit).
     """
+    if not segments:
+        sums = values.new_zeros((size, values.shape[1])).index_add_(0, index, values)
+        counts = values.new_zeros(size).index_add_(0, index, torch.ones_like(index, dtype=values.dtype))
+        return sums / counts.clamp(min=1.0).unsqueeze(1)
     counts_long = torch.zeros(size, dtype=torch.long, device=index.device).scatter_add_(
         0, index, torch.ones_like(index)
     )
     counts = counts_long.to(values.dtype)
-    if segments:
-        ends = torch.cumsum(counts_long, 0)
-        prefix = torch.cat(
-            [values.new_zeros((1, values.shape[1]), dtype=torch.float64), torch.cumsum(values.double(), 0)]
-        )
-        sums = (prefix[ends] - prefix[ends - counts_long]).to(values.dtype)
-    else:
-        sums = values.new_zeros((size, values.shape[1])).index_add_(0, index, values)
+    ends = torch.cumsum(counts_long, 0)
+    prefix = torch.cat(
+        [values.new_zeros((1, values.shape[1]), dtype=torch.float64), torch.cumsum(values.double(), 0)]
+    )
+    sums = (prefix[ends] - prefix[ends - counts_long]).to(values.dtype)
     return sums / counts.clamp(min=1.0).unsqueeze(1)
 
 
