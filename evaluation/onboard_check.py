@@ -90,6 +90,33 @@ def check(checkpoint: Path, onnx_dir: Path, database: list, queries: list) -> di
     return result
 
 
+def request_bytes(onnx_dir: Path, image_path: Path, points_path: Path) -> dict:
+    """Request body sizes of one query both ways, as the client builds them (multipart frame upload
+    with its meta; descriptor JSON from the extractor)."""
+    import cv2
+    import httpx
+
+    from onboard import Extractor
+    from service.client import _query_meta, descriptor_request
+
+    image_bytes, points_bytes = image_path.read_bytes(), points_path.read_bytes()
+    files = _files([frame_payload(image_bytes, points_bytes)], [_query_meta(5, "demo", None)])
+    by_frame = httpx.Request("POST", "http://server/v1/query", files=files)
+    image = cv2.cvtColor(cv2.imread(str(image_path)), cv2.COLOR_BGR2RGB)
+    points = np.frombuffer(points_bytes, "<f4").reshape(-1, 4)
+    descriptor = Extractor(onnx_dir, threads=1).descriptor(image, points)
+    by_descriptor = httpx.Request(
+        "POST", "http://server/v1/query/descriptor", **descriptor_request(descriptor, 5, "demo")
+    )
+    return {
+        "image_bytes": len(image_bytes),
+        "points_bytes": len(points_bytes),
+        "query_by_frame_body_bytes": len(by_frame.read()),
+        "query_by_descriptor_body_bytes": len(by_descriptor.read()),
+        "descriptor_float32_bytes": int(descriptor.nbytes),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m evaluation.onboard_check", description=__doc__)
     parser.add_argument("--onnx-root", type=Path, default=Path("var/onnx"))
@@ -97,7 +124,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--town", type=int, default=3003, help="held-out SynthTown seed")
     parser.add_argument("--frames", type=int, default=25, help="database frames (and as many queries)")
     parser.add_argument("--out", type=Path, help="also write the report here as JSON")
+    parser.add_argument(
+        "--bytes-only",
+        action="store_true",
+        help="only the request sizes of examples/query.* both ways (with --onnx-root/prfusion++)",
+    )
     args = parser.parse_args(argv)
+    if args.bytes_only:
+        examples = Path(__file__).resolve().parent.parent / "examples"
+        sizes = request_bytes(args.onnx_root / "prfusion++", examples / "query.png", examples / "query.bin")
+        print(json.dumps(sizes))
+        return 0
     checkpoints = (
         [Path(p) for p in args.checkpoints.split(",")]
         if args.checkpoints
