@@ -83,14 +83,18 @@ def test_extractor_matches_eager_and_repeats(exported, threads):
     embedder = Embedder.load(checkpoint)
     extractor = Extractor(directory, threads=threads)
     frames = _frames()
-    for image, points in frames:
+    # The rig the service would use: SynthTown's, except for the empty scan, where no point projects
+    # into the image and the service drops the rig (model.preprocess.fit_rig).
+    rigs = [extractor.rig_for(image, points) for image, points in frames]
+    assert [rig is not None for rig in rigs] == [True, True, True, True, False]
+    for (image, points), rig in zip(frames, rigs, strict=True):
         got = extractor.descriptor(image, points)
-        want = embedder.embed([image], [points], [SYNTHTOWN_CALIBRATION])[0]
+        want = embedder.embed([image], [points], [rig])[0]
         assert got.shape == (embedder.descriptor_dim,) and got.dtype == np.float32
         assert np.abs(got - want).max() <= 1e-5
         assert np.array_equal(got, extractor.descriptor(image, points))
     batched = extractor.descriptors([f[0] for f in frames], [f[1] for f in frames])
-    want = embedder.embed([f[0] for f in frames], [f[1] for f in frames], [SYNTHTOWN_CALIBRATION] * 5)
+    want = embedder.embed([f[0] for f in frames], [f[1] for f in frames], rigs)
     assert np.abs(batched - want).max() <= 1e-5
 
 
