@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("tools.serve", "run the HTTP place-recognition service (--demo: the dev mode of make serve)"),
     "eval": ("evaluation.cli", "evaluate a running service on a dataset over HTTP"),
     "bench": ("evaluation.bench", "benchmarks: model | index | http; report rewrites docs/BENCHMARKS.md"),
+    "export": ("tools.export", "export a checkpoint for vehicles: onnx -> model.onnx + preprocess.json"),
     "soak": ("tools.soak", "long load + crash run against a real server; prints figures, writes JSON"),
 }
 # subcommand -> (module, function taking argv, help): the `python -m` tools.

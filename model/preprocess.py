@@ -8,12 +8,16 @@ points -> 1 m voxels (per-voxel PointNet) -> coarser token voxels (F3D tokens, e
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from sensordata.geometry import Calibration, project_points
+
+# Points tried against a rig to see whether any projects into the image (fit_rig).
+_PROJECTION_SAMPLE = 20_000
 
 
 @dataclass(frozen=True)
@@ -190,6 +194,11 @@ def preprocess_points(points: np.ndarray, cfg: PreprocessConfig) -> FramePoints:
     voxel_token = voxel_rows[:, 0]
     voxel_xyz = _segment_mean(xyz, point_voxel, len(voxel_rows), voxel_counts)
 
+    # Points grouped by voxel (stable: canonical order kept inside a voxel), so each voxel's points are
+    # one contiguous run: the exported graph sums them as segments (model/backbones.py scatter_mean).
+    by_voxel = np.argsort(point_voxel, kind="stable")
+    pts, xyz, point_voxel = pts[by_voxel], xyz[by_voxel], point_voxel[by_voxel]
+
     rng = np.linalg.norm(xyz, axis=1)
     point_feats = np.concatenate(
         [
@@ -236,6 +245,26 @@ def project_tokens(token_xyz: np.ndarray, calib: Calibration | None, cfg: Prepro
     return cells
 
 
+def fit_rig(calib: Calibration, image: np.ndarray, points: np.ndarray) -> tuple[Calibration | None, str]:
+    """The rig adapted to the frame's image size, or None (with the reason) when it cannot be used.
+
+    Shared by the service (service/frames.py) and the on-board extractor, so both hand the network the
+    same rig for the same frame.
+    """
+    height, width = image.shape[:2]
+    k = calib.intrinsics
+    if (width, height) != (k.width, k.height):
+        sx, sy = width / k.width, height / k.height
+        if abs(sx - sy) > 0.01 * max(sx, sy):
+            return None, f"image {width}x{height} does not match the rig's {k.width}x{k.height} aspect ratio"
+        calib = Calibration(k.scaled(sx, sy), calib.T_cam_lidar)
+    xyz = points[:: max(1, len(points) // _PROJECTION_SAMPLE), :3]
+    _uv, _depth, valid = project_points(xyz, calib)
+    if not np.any(valid):
+        return None, "no LiDAR point projects into the image with this rig"
+    return calib, ""
+
+
 def prepare_frame(
     image: np.ndarray, points: np.ndarray, calib: Calibration | None, cfg: PreprocessConfig
 ) -> PreparedFrame:
@@ -247,3 +276,44 @@ def prepare_frame(
         token_cell=project_tokens(frame_points.token_xyz, calib, cfg),
         has_calib=calib is not None,
     )
+
+
+def collate_arrays(frames: Sequence[PreparedFrame]) -> dict[str, np.ndarray]:
+    """Prepared frames as one padded batch of numpy arrays, keyed like ``model.batch.Batch``'s fields.
+
+    Points and voxels are ragged, so they are concatenated with global indices (both stay
+    non-decreasing, which the exported graph's segment sums need); 3D tokens are padded to the largest
+    frame with a mask. Torch-free, so the on-board extractor (onboard/) feeds the ONNX graph with it.
+    """
+    if not frames:
+        raise ValueError("cannot collate an empty list of frames")
+    n_max = max(len(f.points.token_xyz) for f in frames)
+    b = len(frames)
+    token_xyz = np.zeros((b, n_max, 3), np.float32)
+    token_feats = np.zeros((b, n_max, 4), np.float32)
+    token_mask = np.zeros((b, n_max), bool)
+    token_cell = np.full((b, n_max), -1, np.int64)
+    point_voxel, voxel_token = [], []
+    voxel_offset = 0
+    for i, frame in enumerate(frames):
+        p = frame.points
+        n = len(p.token_xyz)
+        token_xyz[i, :n] = p.token_xyz
+        token_feats[i, :n] = p.token_feats
+        token_mask[i, :n] = True
+        token_cell[i, :n] = frame.token_cell
+        point_voxel.append(p.point_voxel + voxel_offset)
+        voxel_token.append(p.voxel_token + i * n_max)
+        voxel_offset += len(p.voxel_feats)
+    return {
+        "images": np.stack([f.image for f in frames]),
+        "point_feats": np.concatenate([f.points.point_feats for f in frames]),
+        "point_voxel": np.concatenate(point_voxel),
+        "voxel_feats": np.concatenate([f.points.voxel_feats for f in frames]),
+        "voxel_token": np.concatenate(voxel_token),
+        "token_xyz": token_xyz,
+        "token_feats": token_feats,
+        "token_mask": token_mask,
+        "token_cell": token_cell,
+        "has_calib": np.array([f.has_calib for f in frames], dtype=bool),
+    }

@@ -13,15 +13,17 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("sensordata", "synth", "model", "index", "service", "client", "evaluation", "tools")
+PACKAGES = ("sensordata", "synth", "model", "index", "service", "client", "onboard", "evaluation", "tools")
 
 # package -> the project packages it must not import
 FORBIDDEN: dict[str, set[str]] = {
     "sensordata": set(PACKAGES) - {"sensordata"},
-    "model": {"synth", "evaluation", "service", "index", "client", "tools"},
-    "index": {"synth", "evaluation", "model", "service", "client", "tools"},
-    "service": {"synth", "evaluation", "client", "tools"},
-    "synth": {"model", "index", "service", "client", "evaluation", "tools"},
+    "model": {"synth", "evaluation", "service", "index", "client", "onboard", "tools"},
+    "index": {"synth", "evaluation", "model", "service", "client", "onboard", "tools"},
+    "service": {"synth", "evaluation", "client", "onboard", "tools"},
+    "synth": {"model", "index", "service", "client", "onboard", "evaluation", "tools"},
+    # the vehicle side: the data layer and the model's torch-free preprocessing, nothing of the server
+    "onboard": {"synth", "index", "service", "client", "evaluation", "tools"},
     "client": set(PACKAGES) - {"client"},  # what an outside user installs: HTTP only
 }
 
