@@ -12,6 +12,7 @@ computes wrongly on 2 threads when indices repeat (``check_graph`` refuses such 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -20,7 +21,6 @@ import torch
 from torch import nn
 
 from model.batch import Batch, collate
-from model.config import descriptor_blocks, uses_calibration, uses_images, uses_points
 from model.embedder import Embedder
 from model.network import block_columns
 from model.preprocess import PreparedFrame, prepare_frame
@@ -143,17 +143,17 @@ def preprocess_spec(embedder: Embedder, calib: Calibration | None) -> dict:
         "variant": embedder.variant,
         "checkpoint_sha256": embedder.checkpoint_sha256,
         "checkpoint_file": embedder.checkpoint_path.name if embedder.checkpoint_path else None,
-        "preprocess": config["preprocess"],
-        "uses_images": uses_images(config),
-        "uses_points": uses_points(config),
-        "uses_calibration": uses_calibration(config),
-        "rig": calib.to_dict() if calib is not None and uses_calibration(config) else None,
+        "preprocess": dataclasses.asdict(config.preprocess),
+        "uses_images": config.uses_images,
+        "uses_points": config.uses_points,
+        "uses_calibration": config.uses_calibration,
+        "rig": calib.to_dict() if calib is not None and config.uses_calibration else None,
         "descriptor": {
             "dim": embedder.descriptor_dim,
             "dtype": "float32",
-            "l2_normalised": bool(config["normalize_descriptor"]),
+            "l2_normalised": bool(config.normalize_descriptor),
             "blocks": {name: [cols.start, cols.stop] for name, cols in block_columns(config).items()}
-            if descriptor_blocks(config)
+            if config.descriptor_blocks
             else {},
         },
         "onnx": {"file": "model.onnx", "opset": OPSET, "inputs": list(INPUT_NAMES), "output": "descriptor"},
@@ -172,9 +172,9 @@ def export_onnx(
     out.mkdir(parents=True, exist_ok=True)
     embedder = Embedder.load(checkpoint)
     net = embedder.model.eval()
-    if embedder.config["head"] == "fusion":
-        for solver_cfg in (embedder.config["attention"], embedder.config["diffusion"]):
-            if (solver_cfg["solver"], solver_cfg["steps"]) != ("rk4", 1):
+    if embedder.config.head == "fusion":
+        for solver_cfg in (embedder.config.attention, embedder.config.diffusion):
+            if (solver_cfg.solver, solver_cfg.steps) != ("rk4", 1):
                 raise ValueError(f"only the one-step rk4 exports (config has {solver_cfg})")
     frames = _example_frames(embedder, calib if embedder.uses_calibration else None)
     batch = collate(frames)
