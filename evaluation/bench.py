@@ -21,7 +21,7 @@ from pathlib import Path
 log = logging.getLogger("prfusion.evaluation")
 
 TARGETS = {
-    "model": "model.bench",
+    "model": "evaluation.model_bench",
     "index": "index.bench",
     "http": "tools.http_bench",
     "report": "evaluation.bench_report",

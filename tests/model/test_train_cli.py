@@ -2,7 +2,7 @@ import argparse
 
 import pytest
 
-from model.bench import cost_ratios
+from evaluation.model_bench import cost_ratios
 from model.config import TrainingConfig, load_config
 from model.train import add_arguments, training_settings
 

@@ -16,12 +16,13 @@ from client import PRFusionClient
 from model.checkpoint import file_sha256, init_checkpoint
 from model.embedder import Embedder
 from model.export import export_onnx, scatter_add_nodes
+from model.preprocess import PreprocessConfig
 from onboard import Extractor
 from sensordata.rigs import SYNTHTOWN_CALIBRATION
+from tests.helpers.frames import synthetic_frame
+from tests.helpers.model import TINY
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.append(str(ROOT / "tests" / "model"))
-from model_testdata import TINY, synthetic_frame  # noqa: E402
 
 # Imports torch raises for, run before the extractor: proves it never needs torch.
 BLOCK_TORCH = """
@@ -71,7 +72,7 @@ def test_preprocess_json_describes_the_checkpoint(exported):
     spec = json.loads((directory / "preprocess.json").read_text())
     embedder = Embedder.load(checkpoint)
     assert spec["checkpoint_sha256"] == file_sha256(checkpoint)
-    assert spec["preprocess"] == embedder.config["preprocess"]
+    assert PreprocessConfig.from_dict(spec["preprocess"]) == embedder.config.preprocess
     assert spec["rig"] == SYNTHTOWN_CALIBRATION.to_dict()
     assert spec["descriptor"]["dim"] == embedder.descriptor_dim
     assert spec["descriptor"]["blocks"] == {"f_gfm": [0, 32], "2d": [32, 64], "3d": [64, 96]}
