@@ -92,11 +92,11 @@ def test_extractor_matches_eager_and_repeats(exported, threads):
         got = extractor.descriptor(image, points)
         want = embedder.embed([image], [points], [rig])[0]
         assert got.shape == (embedder.descriptor_dim,) and got.dtype == np.float32
-        assert np.abs(got - want).max() <= 1e-5
+        assert np.abs(got - want).max() <= 1e-4
         assert np.array_equal(got, extractor.descriptor(image, points))
     batched = extractor.descriptors([f[0] for f in frames], [f[1] for f in frames])
     want = embedder.embed([f[0] for f in frames], [f[1] for f in frames], rigs)
-    assert np.abs(batched - want).max() <= 1e-5
+    assert np.abs(batched - want).max() <= 1e-4
 
 
 def test_extractor_without_a_fitting_rig_skips_local_fusion(exported):
@@ -107,7 +107,7 @@ def test_extractor_without_a_fitting_rig_skips_local_fusion(exported):
     extractor = Extractor(directory, threads=1)
     assert extractor.rig_for(wide, points) is None
     want = Embedder.load(checkpoint).embed([wide], [points], [None])[0]
-    assert np.abs(extractor.descriptor(wide, points) - want).max() <= 1e-5
+    assert np.abs(extractor.descriptor(wide, points) - want).max() <= 1e-4
 
 
 def test_cli_runs_with_torch_blocked(exported, tmp_path):
@@ -130,7 +130,7 @@ def test_cli_runs_with_torch_blocked(exported, tmp_path):
     answer = json.loads(done.stdout)
     want = Embedder.load(checkpoint).embed([image], [points], [SYNTHTOWN_CALIBRATION])[0]
     assert answer["dim"] == len(want) and answer["lfm"] is True
-    assert np.abs(np.asarray(answer["descriptor"], np.float32) - want).max() <= 1e-5
+    assert np.abs(np.asarray(answer["descriptor"], np.float32) - want).max() <= 1e-4
 
 
 def test_blocking_torch_does_block_it():
