@@ -12,6 +12,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("model.train", "train a descriptor model from a config"),
     "serve": ("service.cli", "run the HTTP place-recognition service"),
     "eval": ("evaluation.cli", "evaluate a running service on a dataset over HTTP"),
+    "degrade": ("evaluation.degrade_cli", "write a copy of a dataset with degraded query sensors"),
     "bench": ("evaluation.bench", "benchmarks: model | index | http; report rewrites docs/BENCHMARKS.md"),
     "soak": ("service.soak", "long load + crash run against a real server; prints figures, writes JSON"),
 }

@@ -55,7 +55,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="extrinsic errors as t_e_m:r_e_deg pairs, comma-separated (PRFusion++ only)",
     )
     parser.add_argument("--robustness-stride", type=int, default=1, help="use every n-th query in the sweeps")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the noise and extrinsic perturbations")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the noise, extrinsic and --degrade perturbations")
+    parser.add_argument(
+        "--degrade",
+        default="",
+        metavar="SPEC",
+        help="degrade the query runs' sensors, e.g. lidar-beams=8,cam-jpeg=20 (keys: prfusion degrade -h; "
+        "seeded by --seed); the database run stays clean",
+    )
     parser.add_argument("--timeout", type=float, default=300.0, help="seconds to wait for the server")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bars")
 
@@ -75,6 +82,7 @@ def main(args: argparse.Namespace) -> int:
         extrinsic_grid=args.extrinsic_grid,
         robustness_stride=args.robustness_stride,
         seed=args.seed,
+        degrade=args.degrade,
         timeout_s=args.timeout,
         progress=not args.no_progress,
         command=_command_line(args),

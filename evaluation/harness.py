@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from evaluation.metrics import one_percent_n
 from model.geometry import Calibration, perturb_calibration
+from sensordata.degrade import degrade_dataset, parse_spec
 from service.client import FramePayload, PRFusionClient, frame_payload
 from synth.frame import Dataset, Run
 from synth.readers.synthtown import read_synthtown
@@ -56,6 +57,7 @@ class EvalOptions:
     extrinsic_grid: Sequence[tuple[float, float]] = EXTRINSIC_GRID
     robustness_stride: int = 1  # query every n-th frame in the sweeps (they cost one pass each)
     seed: int = 0
+    degrade: str = ""  # a sensordata.degrade spec applied to the query runs (seeded by ``seed``); "" = none
     timeout_s: float = 300.0
     max_batch_bytes: int = MAX_BATCH_BYTES
     progress: bool = True
@@ -347,7 +349,8 @@ def run_evaluation(options: EvalOptions) -> dict[str, Any]:
     if not 1 <= options.k <= 100:
         raise ValueError(f"k must be 1..100 (the API's limit), got {options.k}")
     batch_size = max(1, min(options.batch_size, MAX_BATCH))
-    dataset = open_dataset(options.dataset)
+    spec = parse_spec(options.degrade)  # before any request: a bad spec is the caller's error
+    dataset = degrade_dataset(open_dataset(options.dataset), spec, options.seed)
     if not dataset.database_runs or not dataset.query_runs:
         raise ValueError(f"dataset {dataset.name} needs a database run and at least one query run")
     section = safe_name(options.section or dataset.name, r"[^A-Za-z0-9._:@+-]")
@@ -364,6 +367,8 @@ def run_evaluation(options: EvalOptions) -> dict[str, Any]:
         client.wait_ready(timeout=options.timeout_s)
         info = client.info()
         key = {"checkpoint_sha256": info.get("checkpoint_sha256"), "section": section, "k": options.k}
+        if spec:  # degraded answers are never mixed with clean ones or another spec's / seed's
+            key["degrade"] = {"spec": spec.text, "seed": options.seed}
         cache = QueryCache(out / CACHE_NAME, key)
         if cache.discarded:  # always said: a surprise otherwise
             print(
@@ -412,6 +417,7 @@ def run_evaluation(options: EvalOptions) -> dict[str, Any]:
                 "checkpoint_sha256": info.get("checkpoint_sha256"),
                 "index": f"{info.get('index_backend')} {info.get('index_type')}",
             },
+            "degrade": {"spec": spec.text, "seed": options.seed, "runs": "query"} if spec else None,
             "rig_id": rig_id,
             "lfm_used": any(q.get("lfm") for q in queries),
             "enrollment": enrollment,
