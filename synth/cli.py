@@ -48,6 +48,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers", type=_positive, default=2, help="render processes (default 2; 1 renders in-process)"
     )
+    parser.add_argument(
+        "--hard",
+        action="store_true",
+        help="the hard tier: repeated block geometry and repeated façades, so only the two sensors "
+        "together tell places apart (docs/SYNTHTOWN.md)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -57,10 +63,17 @@ def main(args: argparse.Namespace) -> int:
         print(f"prfusion synth: --out {out} exists and is not a directory", file=sys.stderr)
         return 2
     summary = generate(
-        args.seed, args.out, args.frames, args.conditions, args.workers, progress=not args.quiet
+        args.seed,
+        args.out,
+        args.frames,
+        args.conditions,
+        args.workers,
+        progress=not args.quiet,
+        hard=args.hard,
     )
     print(
-        f"synthtown seed {args.seed}: {summary['frames']} frames in {summary['runs']} runs -> {args.out} "
+        f"synthtown {'hard ' if args.hard else ''}seed {args.seed}: {summary['frames']} frames in "
+        f"{summary['runs']} runs -> {args.out} "
         f"in {summary['seconds']:.1f} s ({summary['frames_per_s']:.1f} frames/s)"
     )
     return 0

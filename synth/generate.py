@@ -55,8 +55,13 @@ class SynthTown:
 
     @classmethod
     def plan(
-        cls, seed: int, frames: int = DEFAULT_FRAMES, conditions: tuple[str, ...] = CONDITIONS
+        cls,
+        seed: int,
+        frames: int = DEFAULT_FRAMES,
+        conditions: tuple[str, ...] = CONDITIONS,
+        hard: bool = False,
     ) -> SynthTown:
+        """Plan the town, route and drives of ``seed``; ``hard`` plans the hard tier (synth/hard.py)."""
         if frames < 1:
             raise ValueError(f"--frames must be at least 1, got {frames}")
         unknown = [c for c in conditions if c not in CONDITIONS]
@@ -65,7 +70,12 @@ class SynthTown:
         if len(set(conditions)) != len(conditions):
             raise ValueError(f"conditions repeat ({', '.join(conditions)}); each names one query run")
         length = frames * FRAME_SPACING_M + 10.0
-        town = Town.from_seed(seed, grid=grid_for(length))
+        if hard:
+            from synth.hard import hard_town
+
+            town = hard_town(seed, grid_for(length), length)
+        else:
+            town = Town.from_seed(seed, grid=grid_for(length))
         route = Route(plan_route(town.roads, length, rng_for(seed, "route")))
         return cls(seed, town, route, plan_runs(seed, route, frames, tuple(conditions)))
 
@@ -109,11 +119,11 @@ class _LazyRunLoader:
 
 
 def synthtown_dataset(
-    seed: int, frames: int = DEFAULT_FRAMES, conditions: tuple[str, ...] = CONDITIONS
+    seed: int, frames: int = DEFAULT_FRAMES, conditions: tuple[str, ...] = CONDITIONS, hard: bool = False
 ) -> Dataset:
     """A SynthTown benchmark as an in-memory `Dataset` whose frames are rendered when indexed
     (what `read_synthtown` would return for the same seed, without touching the disk)."""
-    synth = SynthTown.plan(seed, frames, conditions)
+    synth = SynthTown.plan(seed, frames, conditions, hard)
     runs = [
         Run(
             name=r.name,
@@ -126,8 +136,10 @@ def synthtown_dataset(
         )
         for r in synth.runs
     ]
-    meta = {"town_seed": seed, "generator": GENERATOR_VERSION}
-    return Dataset(name=f"synthtown-{seed}", runs=runs, calib=SYNTHTOWN_CALIBRATION, meta=meta)
+    meta = {"town_seed": seed, "generator": GENERATOR_VERSION, **({"tier": "hard"} if hard else {})}
+    return Dataset(
+        name=f"synthtown-{'hard-' if hard else ''}{seed}", runs=runs, calib=SYNTHTOWN_CALIBRATION, meta=meta
+    )
 
 
 def render_dataset(
@@ -147,9 +159,10 @@ CHUNK_FRAMES = 10  # frames per task handed to a render process
 _worker: dict = {}
 
 
-def _init_worker(seed: int, frames: int, conditions: tuple[str, ...], out: str) -> None:
+def _init_worker(seed: int, frames: int, conditions: tuple[str, ...], out: str, hard: bool = False) -> None:
     _worker.clear()
-    _worker.update(synth=SynthTown.plan(seed, frames, conditions), out=Path(out), run=None, renderer=None)
+    synth = SynthTown.plan(seed, frames, conditions, hard)
+    _worker.update(synth=synth, out=Path(out), run=None, renderer=None)
 
 
 def _render_chunk(run_index: int, frame_indices: list[int], nthreads: int = 1) -> int:
@@ -171,6 +184,7 @@ def generate(
     conditions: tuple[str, ...] = CONDITIONS,
     workers: int = 1,
     progress: bool = True,
+    hard: bool = False,
 ) -> dict:
     """Render the benchmark for ``seed`` into ``out``; returns a summary (frames, seconds, frames/s).
 
@@ -181,7 +195,7 @@ def generate(
     """
     start = time.perf_counter()
     out = Path(out)
-    synth = SynthTown.plan(seed, frames, conditions)
+    synth = SynthTown.plan(seed, frames, conditions, hard)
     conditions = tuple(conditions)
     for run in synth.runs:
         run_dir = out / run.name
@@ -203,7 +217,7 @@ def generate(
         _worker.clear()
     else:
         context = multiprocessing.get_context("spawn")  # fresh interpreters: no forked TBB/embree state
-        initargs = (seed, frames, conditions, str(out))
+        initargs = (seed, frames, conditions, str(out), hard)
         with ProcessPoolExecutor(
             workers, mp_context=context, initializer=_init_worker, initargs=initargs
         ) as pool:
@@ -217,6 +231,8 @@ def generate(
         "frame_spacing_m": FRAME_SPACING_M,
         "route_length_m": round(synth.route.length, 1),
     }
+    if hard:
+        extra["tier"] = "hard"  # synth/hard.py: repeated geometry and repeated façades
     write_manifest(out, seed, synth.manifest_runs(), 25, extra)
     seconds = time.perf_counter() - start
     return {"frames": total, "runs": len(synth.runs), "seconds": seconds, "frames_per_s": total / seconds}

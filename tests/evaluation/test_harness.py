@@ -223,3 +223,42 @@ def test_payload_batches_respect_count_and_bytes():
     ]
     alone = [items for items, _ in payload_batches([5000], make, max_count=3, max_bytes=10)]
     assert alone == [[5000]]
+
+
+def test_degrade_applies_to_queries_only_and_gets_its_own_cache_key(live_server, dataset_dir, tmp_path):
+    report = run_evaluation(
+        EvalOptions(
+            server=live_server.url,
+            dataset=dataset_dir,
+            token=OPERATOR_TOKEN,
+            out=tmp_path,
+            k=5,
+            degrade="cam-exposure=0.5,lidar-noise=0.05",
+            seed=3,
+            progress=False,
+            section="degraded",
+        )
+    )
+    assert report["degrade"] == {"spec": "lidar-noise=0.05,cam-exposure=0.5", "seed": 3, "runs": "query"}
+    assert report["query_count"] == 8 and report["enrollment"]["enrolled_now"] == 6
+    header = json.loads((tmp_path / CACHE_NAME).read_text().splitlines()[0])
+    assert header["cache_key"]["degrade"] == {"spec": "lidar-noise=0.05,cam-exposure=0.5", "seed": 3}
+    clean = run_evaluation(
+        EvalOptions(
+            server=live_server.url,
+            dataset=dataset_dir,
+            token=OPERATOR_TOKEN,
+            out=tmp_path,
+            k=5,
+            progress=False,
+            section="degraded",
+        )
+    )
+    assert clean["degrade"] is None and clean["enrollment"]["enrolled_now"] == 0  # the map is shared
+
+
+def test_eval_rejects_a_bad_degrade_spec_before_any_request(dataset_dir, tmp_path, capsys):
+    argv = ["eval", "--server", "http://127.0.0.1:9", "--dataset", str(dataset_dir), "--token", "t"]
+    code = prfusion_cli.main([*argv, "--out", str(tmp_path), "--degrade", "cam-fog=2"])
+    assert code == 2
+    assert "unknown degradation key 'cam-fog'" in capsys.readouterr().err
