@@ -2,6 +2,7 @@
 and a top-down town map with the route.
 
     python -m synth.figures --seed 7 --out docs/img/synthtown [--frames 120] [--places 40,95]
+    python -m synth.figures --hard --seed 3001 --out docs/img/synthtown --places 18,90 --twins 18,90,54,126
 
 Renders in memory (nothing else is written) and saves small PNGs.
 """
@@ -71,6 +72,21 @@ def condition_grid(dataset: Dataset, db_index: int, scale: float = 0.625) -> np.
     return np.concatenate(columns, axis=1)
 
 
+def place_strip(dataset: Dataset, db_indices: list[int], scale: float = 0.625) -> np.ndarray:
+    """Columns = database frames ``db_indices`` (e.g. the same offset on faces that share a lot plan or a
+    façade look); rows = camera, LiDAR BEV. Shows what each sensor alone can and cannot tell apart."""
+    db = dataset.database_runs[0]
+    columns = []
+    for i in db_indices:
+        frame = db[i]
+        h, w = frame.image.shape[:2]
+        size = (round(w * scale), round(h * scale))
+        cam = cv2.resize(frame.image, size, interpolation=cv2.INTER_AREA)
+        bev = cv2.resize(bev_image(frame.points, w, h), size, interpolation=cv2.INTER_AREA)
+        columns.append(np.concatenate([label(cam, f"place {i}"), label(bev, f"{len(frame.points)} pts")]))
+    return np.concatenate(columns, axis=1)
+
+
 def town_map(synth: SynthTown, size: int = 560) -> np.ndarray:
     """Top view: roads grey, buildings by façade style colour, trees green, route magenta."""
     lo, hi = synth.town.bounds
@@ -105,16 +121,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="docs/img/synthtown")
     parser.add_argument("--frames", type=int, default=120)
     parser.add_argument("--places", default="30,95", help="database frame indices to show")
+    parser.add_argument("--hard", action="store_true", help="the hard tier (file names get a hard_ prefix)")
+    parser.add_argument("--twins", help="database frame indices shown side by side (hard_places.png)")
     args = parser.parse_args(argv)
     out = Path(args.out)
-    dataset = synthtown_dataset(args.seed, args.frames, CONDITIONS)
+    prefix = "hard_" if args.hard else ""
+    dataset = synthtown_dataset(args.seed, args.frames, CONDITIONS, hard=args.hard)
     for k in (int(p) for p in args.places.split(",")):
         grid = condition_grid(dataset, k)
         half = cv2.resize(
             grid, (grid.shape[1] * 3 // 4, grid.shape[0] * 3 // 4), interpolation=cv2.INTER_AREA
         )
-        save_png(out / f"place_{k:03d}_conditions.png", half)
-    save_png(out / "town_map.png", town_map(SynthTown.plan(args.seed, args.frames)))
+        save_png(out / f"{prefix}place_{k:03d}_conditions.png", half)
+    if args.twins:
+        strip = place_strip(dataset, [int(p) for p in args.twins.split(",")])
+        save_png(out / f"{prefix}places.png", strip)
+    save_png(out / f"{prefix}town_map.png", town_map(SynthTown.plan(args.seed, args.frames, hard=args.hard)))
     print(f"figures written to {out}")
     return 0
 
