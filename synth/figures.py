@@ -2,7 +2,8 @@
 and a top-down town map with the route.
 
     python -m synth.figures --seed 7 --out docs/img/synthtown [--frames 120] [--places 40,95]
-    python -m synth.figures --hard --seed 3001 --out docs/img/synthtown --places 18,90 --twins 18,90,54,126
+    python -m synth.figures --hard --seed 3001 --out docs/img/synthtown --places 18 --twins 18,90,54,100
+    python -m synth.figures --seed 3001 --places 40 --degradations "lidar-beams=8;cam-jpeg=5"  # only that
 
 Renders in memory (nothing else is written) and saves small PNGs.
 """
@@ -87,6 +88,23 @@ def place_strip(dataset: Dataset, db_indices: list[int], scale: float = 0.625) -
     return np.concatenate(columns, axis=1)
 
 
+def degradation_strip(frame, specs: list[str], seed: int = 0, scale: float = 0.5) -> np.ndarray:
+    """Columns = one query frame clean, then under each degradation spec (sensordata/degrade.py)."""
+    from sensordata.degrade import parse_spec
+
+    columns = []
+    for text in ["", *specs]:
+        spec = parse_spec(text)
+        image = spec.image(frame.image, seed, frame.run, frame.index)
+        points = spec.points(frame.points, seed, frame.run, frame.index)
+        h, w = image.shape[:2]
+        size = (round(w * scale), round(h * scale))
+        cam = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+        bev = cv2.resize(bev_image(points, w, h), size, interpolation=cv2.INTER_AREA)
+        columns.append(np.concatenate([label(cam, spec.text or "clean"), label(bev, f"{len(points)} pts")]))
+    return np.concatenate(columns, axis=1)
+
+
 def town_map(synth: SynthTown, size: int = 560) -> np.ndarray:
     """Top view: roads grey, buildings by façade style colour, trees green, route magenta."""
     lo, hi = synth.town.bounds
@@ -123,19 +141,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--places", default="30,95", help="database frame indices to show")
     parser.add_argument("--hard", action="store_true", help="the hard tier (file names get a hard_ prefix)")
     parser.add_argument("--twins", help="database frame indices shown side by side (hard_places.png)")
+    parser.add_argument(
+        "--degradations",
+        help="';'-separated degrade specs shown on q_sun frame --places[0] (degradations.png)",
+    )
     args = parser.parse_args(argv)
     out = Path(args.out)
     prefix = "hard_" if args.hard else ""
+    places = [int(p) for p in args.places.split(",")]
+    if args.degradations:
+        frame = synthtown_dataset(args.seed, args.frames, ("sun",), hard=args.hard).run("q_sun")[places[0]]
+        strip = degradation_strip(frame, [t for t in args.degradations.split(";") if t.strip()])
+        save_png(out / f"{prefix}degradations.png", strip)
+        print(f"figure written to {out / f'{prefix}degradations.png'}")
+        return 0
     dataset = synthtown_dataset(args.seed, args.frames, CONDITIONS, hard=args.hard)
-    for k in (int(p) for p in args.places.split(",")):
+    for k in places:
         grid = condition_grid(dataset, k)
         half = cv2.resize(
             grid, (grid.shape[1] * 3 // 4, grid.shape[0] * 3 // 4), interpolation=cv2.INTER_AREA
         )
         save_png(out / f"{prefix}place_{k:03d}_conditions.png", half)
     if args.twins:
-        strip = place_strip(dataset, [int(p) for p in args.twins.split(",")])
-        save_png(out / f"{prefix}places.png", strip)
+        save_png(out / f"{prefix}places.png", place_strip(dataset, [int(p) for p in args.twins.split(",")]))
     save_png(out / f"{prefix}town_map.png", town_map(SynthTown.plan(args.seed, args.frames, hard=args.hard)))
     print(f"figures written to {out}")
     return 0
