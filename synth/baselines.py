@@ -4,6 +4,7 @@
 
 * ``thumbnail``: the image shrunk to 32×24 grey, standardised — what a naive camera descriptor sees;
   repeated façade styles and condition changes confuse it.
+* ``thumbnail + scan-context``: both, concatenated with equal weight — the training-free fusion.
 * ``scan-context``: a polar height map of the scan (20 rings × 60 sectors, 40 m), made yaw-invariant with
   the FFT magnitude along the sectors — geometry only, so it ignores lighting and weather.
 
@@ -46,7 +47,17 @@ def scan_context_descriptor(frame: Frame) -> np.ndarray:
     return desc / (np.linalg.norm(desc) + 1e-9)
 
 
-DESCRIPTORS = {"thumbnail": thumbnail_descriptor, "scan-context": scan_context_descriptor}
+def both_descriptor(frame: Frame) -> np.ndarray:
+    """Thumbnail and scan context side by side, equally weighted: whether the two sensors together still
+    tell places apart where each alone does not (the hard tier, docs/SYNTHTOWN.md)."""
+    return np.concatenate([thumbnail_descriptor(frame), scan_context_descriptor(frame)]) / np.sqrt(2.0)
+
+
+DESCRIPTORS = {
+    "thumbnail": thumbnail_descriptor,
+    "scan-context": scan_context_descriptor,
+    "thumbnail + scan-context": both_descriptor,
+}
 
 
 def describe(run: Run, fn) -> np.ndarray:
