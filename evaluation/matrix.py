@@ -220,8 +220,8 @@ def render_markdown(matrix: dict[str, Any]) -> str:
             cell = row[label]
             if cell.get("note") and cell["AR@1"] is None:
                 cells.append(cell["note"])
-            elif cell.get("note"):
-                cells.append(f"{cell['AR@1']:.1f} {cell['note']}")
+            elif cell.get("note"):  # "= clean": short in the table, spelled out in matrix.json
+                cells.append(f"= {cell['AR@1']:.1f}")
             else:
                 cells.append(f"{cell['AR@1']:.1f}")
         lines.append(f"| {model} | " + " | ".join(cells) + " |")
