@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="extrinsic errors as t_e_m:r_e_deg pairs, comma-separated (PRFusion++ only)",
     )
     parser.add_argument("--robustness-stride", type=int, default=1, help="use every n-th query in the sweeps")
-    parser.add_argument("--seed", type=int, default=0, help="seed of every perturbation (noise, extrinsic, --degrade)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the perturbations, --degrade too")
     parser.add_argument(
         "--degrade",
         default="",
