@@ -211,21 +211,25 @@ def build_matrix(out: Path, models: Sequence[str]) -> dict[str, Any]:
     }
 
 
+def _cell_text(cell: dict[str, Any]) -> str:
+    if cell["AR@1"] is None:
+        return "not run" if cell["note"].startswith("not measured") else cell["note"]
+    return f"= {cell['AR@1']:.1f}" if cell.get("note") else f"{cell['AR@1']:.1f}"
+
+
 def render_markdown(matrix: dict[str, Any]) -> str:
+    """Two tables, rows the models: clean, hard tier and the LiDAR columns; clean and the camera columns.
+    "= x": equals the clean score by construction; "not run": the run stopped before that cell."""
     labels = [c["label"] for c in matrix["columns"]]
-    lines = ["| model | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
-    for model, row in matrix["rows"].items():
-        cells = []
-        for label in labels:
-            cell = row[label]
-            if cell.get("note") and cell["AR@1"] is None:
-                cells.append(cell["note"])
-            elif cell.get("note"):  # "= clean": short in the table, spelled out in matrix.json
-                cells.append(f"= {cell['AR@1']:.1f}")
-            else:
-                cells.append(f"{cell['AR@1']:.1f}")
-        lines.append(f"| {model} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    lidar = [label for label in labels if not label.startswith(("cam-", "no-camera"))]
+    camera = ["clean", *[label for label in labels if label.startswith(("cam-", "no-camera"))]]
+    out = []
+    for group in (lidar, camera):
+        out += ["| model | " + " | ".join(group) + " |", "|---|" + "---|" * len(group)]
+        for model, row in matrix["rows"].items():
+            out.append(f"| {model} | " + " | ".join(_cell_text(row[label]) for label in group) + " |")
+        out.append("")
+    return "\n".join(out)
 
 
 def plot_matrix(matrix: dict[str, Any], path: Path) -> Path:
