@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("model.train", "train a descriptor model from a config"),
     "serve": ("tools.serve", "run the HTTP place-recognition service (--demo: the dev mode of make serve)"),
     "eval": ("evaluation.cli", "evaluate a running service on a dataset over HTTP"),
+    "degrade": ("evaluation.degrade_cli", "write a copy of a dataset with degraded query sensors"),
     "bench": ("evaluation.bench", "benchmarks: model | index | http; report rewrites docs/BENCHMARKS.md"),
     "export": ("tools.export", "export a checkpoint for vehicles: onnx -> model.onnx + preprocess.json"),
     "soak": ("tools.soak", "long load + crash run against a real server; prints figures, writes JSON"),
