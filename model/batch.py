@@ -28,6 +28,8 @@ class Batch:
     token_mask: torch.Tensor  # B×N bool, True for real tokens
     token_cell: torch.Tensor  # B×N int64 feature-grid cell, -1 for unseen or padding
     has_calib: torch.Tensor  # B bool: a rig was given (LFM runs only for these frames)
+    has_image: torch.Tensor  # B bool: False where the camera is missing (images row is a zero stand-in)
+    has_points: torch.Tensor  # B bool: False where the LiDAR is missing (one zero token stands in)
 
     @property
     def size(self) -> int:
@@ -69,4 +71,6 @@ def collate(frames: Sequence[PreparedFrame]) -> Batch:
         token_mask=torch.from_numpy(token_mask),
         token_cell=torch.from_numpy(token_cell),
         has_calib=torch.tensor([f.has_calib for f in frames], dtype=torch.bool),
+        has_image=torch.tensor([f.has_image for f in frames], dtype=torch.bool),
+        has_points=torch.tensor([f.has_points for f in frames], dtype=torch.bool),
     )

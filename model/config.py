@@ -53,6 +53,11 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "max_tokens_3d": 384,
     },
     "image_backbone": {"widths": [32, 64, 128], "out_norm": False},
+    # "cnn": the small CNN above, trained from scratch (every shipped checkpoint). "efficientnet-lite0": the
+    # ImageNet-pretrained EfficientNet-Lite0 of model/efficientnet.py cut at ``image_cut_stride`` (8 or 16)
+    # and projected to ``channels``; it expects preprocess image_mean / image_std 0.5 (its [-1, 1] input).
+    "image_backbone_kind": "cnn",
+    "image_cut_stride": 8,
     "point_backbone": {"point_width": 48, "voxel_width": 96, "knn": 8, "message_layers": 2},
     "attention": {
         "heads": 4,
@@ -90,6 +95,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
     # L2-normalised and scaled by its weight before concatenation, so squared descriptor distances are the
     # weighted sum of the blocks' own (unit) distances; a block missing from the dict gets weight 0.
     "block_weights": None,
+    # True: the network has learned stand-ins for a missing camera (image tokens) and a missing LiDAR (one
+    # 3D token), trained with modality dropout (training setting ``modality_dropout``), so a fused model
+    # answers camera-only and LiDAR-only queries. False: a fused model needs both sensors.
+    "missing_sensor_path": False,
     "lfm_window": [1, 1],
     "diffusion": {"k": 25, "solver": "rk4", "steps": 1, "key_dim": 32},
 }
@@ -103,12 +112,16 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "fusion_zero_init": False,
     "block_weights": None,
     "gfm_unit_tokens": False,
+    "image_backbone_kind": "cnn",
+    "image_cut_stride": 8,
+    "missing_sensor_path": False,
 }
 
 _HEADS = ("fusion", "late", "image", "points")
 _METRICS = ("ode", "direct", "ones")
 _ACTIVATIONS = ("relu", "identity")
 _GFM_MERGES = ("add", "context")
+_IMAGE_BACKBONES = ("cnn", "efficientnet-lite0")
 _FIXED_STEP_SOLVERS = ("euler", "midpoint", "rk4", "explicit_adams", "implicit_adams")
 
 
@@ -182,7 +195,12 @@ def validate_config(config: dict) -> None:
     pre = config["preprocess"]
     if pre["token_voxel_size_m"] < pre["voxel_size_m"]:
         raise ValueError("preprocess.token_voxel_size_m must be >= voxel_size_m")
-    if config["image_backbone"]["widths"][-1] != config["channels"]:
+    kind = config["image_backbone_kind"]
+    if kind not in _IMAGE_BACKBONES:
+        raise ValueError(f"image_backbone_kind must be one of {_IMAGE_BACKBONES}, got {kind!r}")
+    if config["image_cut_stride"] not in (8, 16):
+        raise ValueError(f"image_cut_stride must be 8 or 16, got {config['image_cut_stride']!r}")
+    if kind == "cnn" and config["image_backbone"]["widths"][-1] != config["channels"]:
         raise ValueError("image_backbone.widths[-1] must equal channels")
 
 
@@ -205,3 +223,20 @@ def uses_points(config: dict) -> bool:
 
 def uses_calibration(config: dict) -> bool:
     return config["head"] == "fusion" and bool(config["lfm"])
+
+
+CAMERA, LIDAR = "camera", "lidar"
+
+
+def sensor_sets(config: dict) -> tuple[tuple[str, ...], ...]:
+    """The sensor sets a model answers queries from, the full set first. A one-sensor model answers a frame
+    that also has the other sensor (ignored); late fusion answers either sensor alone (the missing block
+    zeroed, model/network.py); a fused model only if trained with its missing-sensor path."""
+    head = config["head"]
+    if head == "image":
+        return ((CAMERA, LIDAR), (CAMERA,))
+    if head == "points":
+        return ((CAMERA, LIDAR), (LIDAR,))
+    if head == "late" or config.get("missing_sensor_path", False):
+        return ((CAMERA, LIDAR), (CAMERA,), (LIDAR,))
+    return ((CAMERA, LIDAR),)

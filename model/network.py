@@ -14,6 +14,7 @@ from torch import nn
 from model.backbones import ImageBackbone, PointBackbone
 from model.batch import Batch
 from model.config import descriptor_blocks, uses_images, uses_points
+from model.efficientnet import PretrainedImageBackbone
 from model.fusion import GlobalFusion, LocalFusion, NeuralDiffusion
 from model.layers import GeM
 from model.preprocess import PreprocessConfig
@@ -37,14 +38,23 @@ class PlaceNet(nn.Module):
         self.head = config["head"]
         self.preprocess_config = PreprocessConfig.from_dict(config["preprocess"])
         self.descriptor_dim = descriptor_dim(config)
+        grid = self.preprocess_config.feature_grid
         if uses_images(config):
-            self.image_backbone = ImageBackbone(**config["image_backbone"])
+            if config["image_backbone_kind"] == "efficientnet-lite0":
+                self.image_backbone = PretrainedImageBackbone(c, config["image_cut_stride"], grid)
+            else:
+                self.image_backbone = ImageBackbone(**config["image_backbone"])
             self.gem_2d = GeM()
             self.fc_2d = nn.Linear(c, c) if config["descriptor_fc"] else nn.Identity()
         if uses_points(config):
             self.point_backbone = PointBackbone(c, **config["point_backbone"])
             self.gem_3d = GeM()
             self.fc_3d = nn.Linear(c, c) if config["descriptor_fc"] else nn.Identity()
+        self.missing_2d = self.missing_3d = None
+        if self.head == "fusion" and config["missing_sensor_path"]:
+            # Learned stand-ins for a missing sensor: one token per image-grid cell, one 3D token.
+            self.missing_2d = nn.Parameter(0.02 * torch.randn(1, grid[0] * grid[1], c))
+            self.missing_3d = nn.Parameter(0.02 * torch.randn(1, 1, c))
         self.gfm_in = self.gfm_out = self.lfm = self.ndm = None
         if self.head == "fusion":
             att = config["attention"]
@@ -54,7 +64,6 @@ class PlaceNet(nn.Module):
                 self.gfm_in = GlobalFusion(*gfm_args)
                 self.gfm_out = GlobalFusion(*gfm_args)
             if config["lfm"]:
-                grid = self.preprocess_config.feature_grid
                 self.lfm = LocalFusion(c, att, grid, tuple(config["lfm_window"]))
             if config["ndm"]:
                 nd = config["diffusion"]
@@ -85,11 +94,16 @@ class PlaceNet(nn.Module):
         mask = batch.token_mask
         f2d = self.image_backbone(batch.images)[0] if uses_images(self.config) else None
         f3d = self.point_backbone(batch) if uses_points(self.config) else None
+        if self.missing_2d is not None and self.missing_3d is not None:
+            f2d = torch.where(batch.has_image[:, None, None], f2d, self.missing_2d.expand_as(f2d))
+            stand_in = self.missing_3d * mask[..., None]
+            f3d = torch.where(batch.has_points[:, None, None], f3d, stand_in)
         if self.head == "fusion":
             if self.gfm_in is not None:
                 f2d, f3d, _ = self.gfm_in(f2d, f3d, mask)
             if self.lfm is not None:
-                f2d, f3d = self.lfm(f2d, f3d, batch.token_cell, mask, batch.has_calib)
+                calibrated = batch.has_calib & batch.has_image & batch.has_points
+                f2d, f3d = self.lfm(f2d, f3d, batch.token_cell, mask, calibrated)
             if self.ndm is not None:
                 f2d = self.ndm(f2d)
             if self.gfm_out is not None:
@@ -100,6 +114,10 @@ class PlaceNet(nn.Module):
             parts.append(self.fc_2d(self.gem_2d(f2d)))
         if f3d is not None:
             parts.append(self.fc_3d(self.gem_3d(f3d, mask)))
+        if self.head == "late":
+            # A missing sensor's block is zero, so the (normalised) descriptor is the present block alone,
+            # unit length like any other: docs/MODEL.md § "Queries with one sensor missing".
+            parts = [parts[0] * batch.has_image[:, None], parts[1] * batch.has_points[:, None]]
         weights = self.config["block_weights"]
         if weights is not None:
             names = descriptor_blocks(self.config)

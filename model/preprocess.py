@@ -58,6 +58,9 @@ class PreparedFrame:
     points: FramePoints
     token_cell: np.ndarray  # N int64: feature-grid cell (row * cols + col) of each token, -1 if unseen
     has_calib: bool
+    # False: that sensor is missing; the arrays are zero stand-ins the network replaces or ignores.
+    has_image: bool = True
+    has_points: bool = True
 
 
 def preprocess_image(image: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
@@ -237,13 +240,22 @@ def project_tokens(token_xyz: np.ndarray, calib: Calibration | None, cfg: Prepro
 
 
 def prepare_frame(
-    image: np.ndarray, points: np.ndarray, calib: Calibration | None, cfg: PreprocessConfig
+    image: np.ndarray | None, points: np.ndarray | None, calib: Calibration | None, cfg: PreprocessConfig
 ) -> PreparedFrame:
-    """The whole shared preprocessing of one frame."""
-    frame_points = preprocess_points(points, cfg)
+    """The whole shared preprocessing of one frame. ``image`` or ``points`` None: that sensor is missing
+    (a zero image / the one-zero-token scan stand in, flagged so the network knows); a frame missing a
+    sensor has no calibrated fusion, so its rig is dropped."""
+    has_image, has_points = image is not None, points is not None
+    frame_points = preprocess_points(points, cfg) if has_points else _empty_points()
+    if not (has_image and has_points):
+        calib = None
     return PreparedFrame(
-        image=preprocess_image(image, cfg),
+        image=preprocess_image(image, cfg)
+        if has_image
+        else np.zeros((3, cfg.image_height, cfg.image_width), np.float32),
         points=frame_points,
         token_cell=project_tokens(frame_points.token_xyz, calib, cfg),
         has_calib=calib is not None,
+        has_image=has_image,
+        has_points=has_points,
     )
