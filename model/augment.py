@@ -6,6 +6,7 @@ projects onto the same pixel and the calibrated LFM sees consistent geometry.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from model.geometry import Calibration, rotation_about_axis
@@ -44,3 +45,56 @@ def augment_points(
         R4[:3, :3] = R.T
         calib = Calibration(calib.intrinsics, calib.T_cam_lidar @ R4)
     return pts, calib
+
+
+# Sensor degradations used as training augmentation (issue 20). The parameters are this file's own, drawn
+# per frame, and deliberately not those of any evaluation tier: a model trained on them should hold up
+# under degradations it has not seen exactly.
+POINT_DEGRADATIONS = ("beams", "range", "sector", "drop")
+IMAGE_DEGRADATIONS = ("dark", "blur", "blotch")
+
+
+def degrade_points(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A cheaper or obstructed LiDAR: one to four of fewer beams (every 2nd-4th elevation band kept), a
+    shorter range (12-40 m), an occluded azimuth sector (30-140 deg) and random point loss (30-80 %)."""
+    pts = np.asarray(points, dtype=np.float32)
+    chosen = [name for name in POINT_DEGRADATIONS if rng.random() < 0.5]
+    if not chosen:
+        chosen = [POINT_DEGRADATIONS[int(rng.integers(len(POINT_DEGRADATIONS)))]]
+    horizontal = np.hypot(pts[:, 0], pts[:, 1])
+    keep = np.ones(len(pts), dtype=bool)
+    if "beams" in chosen:
+        elevation_deg = np.degrees(np.arctan2(pts[:, 2], horizontal))
+        band = np.floor(elevation_deg / rng.uniform(0.3, 1.0)).astype(np.int64)
+        keep &= band % int(rng.integers(2, 5)) == 0
+    if "range" in chosen:
+        keep &= np.linalg.norm(pts[:, :3], axis=1) <= rng.uniform(12.0, 40.0)
+    if "sector" in chosen:
+        azimuth = np.arctan2(pts[:, 1], pts[:, 0])
+        centre, half_width = rng.uniform(-np.pi, np.pi), np.radians(rng.uniform(30.0, 140.0)) / 2
+        keep &= np.abs(np.angle(np.exp(1j * (azimuth - centre)))) > half_width
+    if "drop" in chosen:
+        keep &= rng.random(len(pts)) >= rng.uniform(0.3, 0.8)
+    return pts[keep]
+
+
+def degrade_image(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A camera in bad conditions: one to three of underexposure (gain 0.12-0.5, gamma 1.2-2), defocus blur
+    (sigma 1.5-4 px at 320 px width) and a soft dirt blotch (radius 10-30 % of the width)."""
+    img = np.asarray(image).astype(np.float32)
+    chosen = [name for name in IMAGE_DEGRADATIONS if rng.random() < 0.5]
+    if not chosen:
+        chosen = [IMAGE_DEGRADATIONS[int(rng.integers(len(IMAGE_DEGRADATIONS)))]]
+    h, w = img.shape[:2]
+    if "dark" in chosen:
+        img = 255.0 * (img / 255.0) ** rng.uniform(1.2, 2.0) * rng.uniform(0.12, 0.5)
+    if "blur" in chosen:
+        img = cv2.GaussianBlur(img, (0, 0), rng.uniform(1.5, 4.0) * w / 320.0)
+    if "blotch" in chosen:
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        cx, cy, radius = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(0.1, 0.3) * w
+        opacity = rng.uniform(0.7, 1.0)
+        alpha = np.clip(1.5 - np.hypot(xx - cx, yy - cy) / radius, 0.0, 1.0)[..., None] * opacity
+        dirt = np.array([70.0, 55.0, 40.0], np.float32) * rng.uniform(0.3, 1.0)
+        img = img * (1 - alpha) + dirt * alpha
+    return np.clip(img, 0, 255).astype(np.uint8)

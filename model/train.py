@@ -23,11 +23,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.augment import augment_image, augment_points
+from model.augment import augment_image, augment_points, degrade_image, degrade_points
 from model.batch import collate
 from model.checkpoint import save_checkpoint
-from model.config import load_config, uses_calibration
+from model.config import CAMERA, LIDAR, load_config, sensor_sets, uses_calibration
 from model.data import REPO_ROOT, PairSampler, TownFrames, ensure_town
+from model.efficientnet import PretrainedImageBackbone
 from model.losses import batch_hard_triplet_loss
 from model.network import PlaceNet, block_columns
 from model.preprocess import PreprocessConfig, prepare_frame
@@ -64,6 +65,18 @@ TRAIN_DEFAULTS = {
     # Learning rate of the fusion modules (GFM, LFM, NDM) as a fraction of "lr". The authors train them at
     # 1e-4 against 1e-3 for the point backbone (their tools/options.py: fusion_lr, cloud_lr); 1 = one rate.
     "fusion_lr_scale": 1.0,
+    # Modality dropout: the fraction of training frames with one sensor removed (camera or LiDAR, half each),
+    # so the network learns its missing-sensor path (config ``missing_sensor_path``; late fusion needs none).
+    "modality_dropout": 0.0,
+    # The fraction of (complete) training frames with one sensor degraded (model.augment.degrade_points /
+    # degrade_image, half each): fewer beams, short range, occluded sector, point loss; dark, blur, dirt.
+    "sensor_degradation": 0.0,
+    # Learning rate of a pretrained image body (image_backbone_kind efficientnet-lite0) as a fraction of "lr"
+    # (0 = frozen); its new 1x1 projection trains at "lr".
+    "image_lr_scale": 1.0,
+    # Also save the resume state every N steps within an epoch (0: at epoch ends only), so a long run
+    # interrupted mid-epoch loses at most N steps.
+    "checkpoint_every": 0,
     "seed": 0,
 }
 
@@ -80,6 +93,10 @@ CLI_SETTINGS = (
     "daylight_epochs",
     "block_loss_weight",
     "fusion_lr_scale",
+    "modality_dropout",
+    "sensor_degradation",
+    "image_lr_scale",
+    "checkpoint_every",
 )
 
 
@@ -111,15 +128,37 @@ def training_settings(config: dict, args: argparse.Namespace) -> dict:
     overlap = set(settings["train_seeds"]) & ({settings["val_seed"]} | set(settings["eval_seeds"]))
     if overlap:
         raise ValueError(f"training seeds {sorted(overlap)} are also validation/evaluation towns")
+    answers = sensor_sets(config)
+    if settings["modality_dropout"] > 0 and not ((CAMERA,) in answers and (LIDAR,) in answers):
+        raise ValueError(
+            f"modality_dropout needs a model that answers either sensor alone (late fusion, or a fused "
+            f"model with missing_sensor_path); {config['variant']} answers {answers}"
+        )
     return settings
 
 
 def make_batch(town: TownFrames, idx: np.ndarray, pre: PreprocessConfig, calibrated: bool, s: dict, rng):
+    """One augmented training batch. Modality dropout and degradations draw from ``rng`` only when their
+    setting is on, so a run without them samples exactly as before they existed."""
     frames = []
     for i in idx:
         calib = town.calib if calibrated and rng.random() >= s["calib_dropout"] else None
-        points, calib = augment_points(town.points[i], calib, rng)
-        frames.append(prepare_frame(augment_image(town.images[i], rng), points, calib, pre))
+        image, points = town.images[i], town.points[i]
+        drop_camera = drop_lidar = False
+        if s["modality_dropout"] > 0 and rng.random() < s["modality_dropout"]:
+            drop_camera = bool(rng.random() < 0.5)
+            drop_lidar = not drop_camera
+        elif s["sensor_degradation"] > 0 and rng.random() < s["sensor_degradation"]:
+            if rng.random() < 0.5:
+                points = degrade_points(points, rng)
+            else:
+                image = degrade_image(image, rng)
+        points, calib = augment_points(points, calib, rng)
+        frames.append(
+            prepare_frame(
+                None if drop_camera else augment_image(image, rng), None if drop_lidar else points, calib, pre
+            )
+        )
     return collate(frames), torch.from_numpy(town.xy[idx])
 
 
@@ -154,15 +193,25 @@ def town_recall(model: PlaceNet, town: TownFrames, calibrated: bool) -> dict:
     return {"r1": per_run, "ar1": float(np.mean(list(per_run.values()))) if per_run else float("nan")}
 
 
-def block_losses(descriptors: torch.Tensor, xy: torch.Tensor, blocks: list[slice], s: dict) -> torch.Tensor:
+def block_losses(
+    descriptors: torch.Tensor,
+    xy: torch.Tensor,
+    blocks: list[slice],
+    s: dict,
+    present: list[torch.Tensor] | None = None,
+) -> torch.Tensor:
     """``block_loss_weight`` x the batch-hard triplet loss of each modality block on its own (none for a
-    one-block descriptor, whose block loss is the main loss)."""
+    one-block descriptor, whose block loss is the main loss). ``present``: per block, the frames that have
+    its sensor; a frame without it (modality dropout) is left out of that block's loss."""
     if s["block_loss_weight"] == 0.0 or len(blocks) < 2:
         return descriptors.new_zeros(())
     total = descriptors.new_zeros(())
-    for cols in blocks:
-        block = torch.nn.functional.normalize(descriptors[:, cols], dim=1)
-        total = total + batch_hard_triplet_loss(block, xy, s["margin"], s["positive_m"], s["negative_m"]).loss
+    for b, cols in enumerate(blocks):
+        block, block_xy = torch.nn.functional.normalize(descriptors[:, cols], dim=1), xy
+        if present is not None and not bool(present[b].all()):
+            block, block_xy = block[present[b]], xy[present[b]]
+        loss = batch_hard_triplet_loss(block, block_xy, s["margin"], s["positive_m"], s["negative_m"]).loss
+        total = total + loss
     return s["block_loss_weight"] * total
 
 
@@ -171,14 +220,21 @@ def load_town(seed: int, frames: int) -> TownFrames:
 
 
 def parameter_groups(model: PlaceNet, settings: dict) -> list[dict]:
-    """Optimizer groups: the fusion modules at ``lr x fusion_lr_scale``, the rest at ``lr`` (one group when
-    the scale is 1, so optimizer states saved before the setting existed still resume)."""
+    """Optimizer groups: the fusion modules at ``lr x fusion_lr_scale``, a pretrained image body at ``lr x
+    image_lr_scale``, the rest at ``lr`` (one group when both scales are 1, so optimizer states saved before
+    the settings existed still resume)."""
+    scaled = []
     fusion = [p for module in model.fusion_modules() for p in module.parameters()]
-    if settings["fusion_lr_scale"] == 1.0 or not fusion:
+    if settings["fusion_lr_scale"] != 1.0 and fusion:
+        scaled.append((fusion, settings["fusion_lr_scale"]))
+    image_backbone = getattr(model, "image_backbone", None)
+    if settings["image_lr_scale"] != 1.0 and isinstance(image_backbone, PretrainedImageBackbone):
+        scaled.append((list(image_backbone.body.parameters()), settings["image_lr_scale"]))
+    if not scaled:
         return [{"params": list(model.parameters())}]
-    fusion_ids = {id(p) for p in fusion}
-    rest = [p for p in model.parameters() if id(p) not in fusion_ids]
-    return [{"params": rest}, {"params": fusion, "lr": settings["lr"] * settings["fusion_lr_scale"]}]
+    scaled_ids = {id(p) for params, _ in scaled for p in params}
+    rest = [p for p in model.parameters() if id(p) not in scaled_ids]
+    return [{"params": rest}] + [{"params": params, "lr": settings["lr"] * scale} for params, scale in scaled]
 
 
 def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -> dict:
@@ -193,6 +249,7 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
     )
     history: list[dict] = []
     start_epoch, wall_before = 0, 0.0
+    partial: dict | None = None  # the epoch in progress when a mid-epoch state was saved
     state_file = resume_path(out)
     if resume:
         if not state_file.is_file():
@@ -202,7 +259,29 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
         history, start_epoch, wall_before = state["history"], state["epoch"] + 1, state["wall_s"]
-        print(f"resuming {out} after epoch {start_epoch}", file=sys.stderr)
+        partial = state.get("partial")
+        where = (
+            f"step {partial['step']} of epoch {partial['epoch'] + 1}" if partial else f"epoch {start_epoch}"
+        )
+        print(f"resuming {out} after {where}", file=sys.stderr)
+
+    def save_state(finished_epoch: int, wall: float, in_progress: dict | None) -> None:
+        """The resume state: weights, optimizer and schedule after ``finished_epoch`` (-1: none) and, saved
+        mid-epoch, the epoch in progress (its step, losses so far and both random generators' states)."""
+        state_file.parent.mkdir(parents=True, exist_ok=True)
+        payload = {
+            "state_dict": model.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "schedule": schedule.state_dict(),
+            "history": history,
+            "epoch": finished_epoch,
+            "wall_s": wall,
+        }
+        if in_progress is not None:
+            payload["partial"] = in_progress
+        tmp = state_file.with_name(state_file.name + ".tmp")
+        torch.save(payload, tmp)
+        tmp.replace(state_file)
 
     towns = [load_town(seed, settings["frames"]) for seed in settings["train_seeds"]]
     samplers = [PairSampler(t, settings["positive_m"], settings["negative_m"]) for t in towns]
@@ -213,7 +292,8 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
     )
     val_town = load_town(settings["val_seed"], settings["val_frames"])
     calibrated = uses_calibration(config)
-    modality_blocks = [cols for name, cols in block_columns(config).items() if name in ("2d", "3d")]
+    modality_names = [name for name in block_columns(config) if name in ("2d", "3d")]
+    modality_blocks = [block_columns(config)[name] for name in modality_names]
     pre = model.preprocess_config
     started = time.time()
     meta: dict = {}
@@ -222,9 +302,15 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
         rng = np.random.default_rng([settings["seed"], epoch])
         torch.manual_seed(settings["seed"] * 1000 + epoch)
         epoch_samplers = daylight_samplers if epoch < settings["daylight_epochs"] else samplers
-        losses, active = [], []
-        bar = tqdm(range(settings["steps_per_epoch"]), desc=f"{config['variant']} epoch {epoch + 1}")
-        for _ in bar:
+        losses, active, first_step = [], [], 0
+        if partial is not None and partial["epoch"] == epoch:
+            rng.bit_generator.state = json.loads(partial["numpy_rng"])
+            torch.set_rng_state(partial["torch_rng"])
+            losses, active, first_step = list(partial["losses"]), list(partial["active"]), partial["step"]
+        partial = None
+        steps = range(first_step, settings["steps_per_epoch"])
+        bar = tqdm(steps, desc=f"{config['variant']} epoch {epoch + 1}", initial=first_step)
+        for step in bar:
             t = int(rng.integers(len(towns)))
             batch, xy = make_batch(
                 towns[t], epoch_samplers[t].sample(settings["pairs"], rng), pre, calibrated, settings, rng
@@ -233,7 +319,8 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
             stats = batch_hard_triplet_loss(
                 descriptors, xy, settings["margin"], settings["positive_m"], settings["negative_m"]
             )
-            loss = stats.loss + block_losses(descriptors, xy, modality_blocks, settings)
+            present = [batch.has_image if name == "2d" else batch.has_points for name in modality_names]
+            loss = stats.loss + block_losses(descriptors, xy, modality_blocks, settings, present)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -242,6 +329,17 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
             losses.append(stats.loss.item())
             active.append(stats.active_fraction)
             bar.set_postfix(loss=f"{np.mean(losses[-10:]):.3f}", active=f"{np.mean(active[-10:]):.2f}")
+            every = settings["checkpoint_every"]
+            if every and (step + 1) % every == 0 and step + 1 < settings["steps_per_epoch"]:
+                in_progress = {
+                    "epoch": epoch,
+                    "step": step + 1,
+                    "losses": losses,
+                    "active": active,
+                    "numpy_rng": json.dumps(rng.bit_generator.state),
+                    "torch_rng": torch.get_rng_state(),
+                }
+                save_state(epoch - 1, wall_before + time.time() - started, in_progress)
         val = town_recall(model, val_town, calibrated)
         wall = wall_before + time.time() - started
         history.append(
@@ -274,18 +372,7 @@ def train(config: dict, out: Path, settings: dict, resume: bool, command: str) -
             "torch_threads": torch.get_num_threads(),
         }
         sha = save_checkpoint(out, model, config, meta)
-        state_file.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(
-            {
-                "state_dict": model.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "schedule": schedule.state_dict(),
-                "history": history,
-                "epoch": epoch,
-                "wall_s": wall,
-            },
-            state_file,
-        )
+        save_state(epoch, wall, None)
         sidecar = {"variant": config["variant"], "checkpoint_sha256": sha, "config": config, **meta}
         out.with_suffix(".json").write_text(json.dumps(sidecar, indent=2) + "\n")
     return meta
@@ -324,6 +411,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         dest="fusion_lr_scale",
         type=float,
         help="learning rate of GFM / LFM / NDM as a fraction of the others' (default 1; the authors' 0.1)",
+    )
+    parser.add_argument(
+        "--modality-dropout",
+        dest="modality_dropout",
+        type=float,
+        help="fraction of frames with the camera or the LiDAR removed (default 0; needs a model that answers "
+        "either sensor alone)",
+    )
+    parser.add_argument(
+        "--sensor-degradation",
+        dest="sensor_degradation",
+        type=float,
+        help="fraction of frames with one sensor degraded by model.augment (default 0)",
+    )
+    parser.add_argument(
+        "--image-lr-scale",
+        dest="image_lr_scale",
+        type=float,
+        help="learning rate of a pretrained image body as a fraction of the others' (default 1; 0 = frozen)",
+    )
+    parser.add_argument(
+        "--checkpoint-every",
+        dest="checkpoint_every",
+        type=int,
+        help="also save the resume state every N steps within an epoch (default 0: epoch ends only)",
     )
     parser.add_argument(
         "--threads",

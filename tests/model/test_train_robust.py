@@ -1,0 +1,141 @@
+"""Modality-robust training on a tiny config: modality dropout, sensor degradations, the pretrained branch's
+learning rate, and a run interrupted mid-epoch that resumes to exactly the weights of an uninterrupted one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from evaluation_testdata import write_tiny_dataset
+from model_testdata import TINY, synthetic_frame
+
+import model.train as train_mod
+from model.augment import degrade_image, degrade_points
+from model.config import load_config
+from model.data import TownFrames
+from model.network import PlaceNet
+from model.train import TRAIN_DEFAULTS, make_batch, parameter_groups, train, training_settings
+from synth.readers.synthtown import read_synthtown
+
+ROBUST = {**TINY, "missing_sensor_path": True}
+
+
+@pytest.fixture
+def tiny_town(tmp_path, monkeypatch) -> TownFrames:
+    """Every training and validation town is the harness's tiny dataset; resume states go under tmp_path."""
+    town = TownFrames.load(read_synthtown(write_tiny_dataset(tmp_path / "tiny")), progress=False)
+    monkeypatch.setattr(train_mod, "load_town", lambda seed, frames: town)
+    monkeypatch.setattr(train_mod, "REPO_ROOT", tmp_path)
+    return town
+
+
+def _settings(**changes) -> dict:
+    return {
+        **TRAIN_DEFAULTS,
+        "train_seeds": [1],
+        "val_seed": 2,
+        "eval_seeds": [3],
+        "epochs": 2,
+        "steps_per_epoch": 3,
+        "pairs": 2,
+        "daylight_epochs": 1,
+        "modality_dropout": 0.5,
+        "sensor_degradation": 0.5,
+        **changes,
+    }
+
+
+def test_point_degradation_removes_points_and_keeps_columns():
+    _, points = synthetic_frame(0, 5000)
+    rng = np.random.default_rng(0)
+    kept = [len(degrade_points(points, rng)) for _ in range(20)]
+    assert all(0 <= n < len(points) for n in kept)
+    assert degrade_points(points, rng).shape[1] == 4
+
+
+def test_image_degradation_keeps_shape_and_type_and_changes_the_image():
+    image, _ = synthetic_frame(0)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        out = degrade_image(image, rng)
+        assert out.shape == image.shape and out.dtype == np.uint8
+        assert not np.array_equal(out, image)
+
+
+def test_modality_dropout_removes_one_sensor_per_dropped_frame(tiny_town):
+    config = load_config("prfusion++", ROBUST)
+    pre = PlaceNet(config).preprocess_config
+    idx = np.arange(len(tiny_town))
+    settings = _settings(modality_dropout=0.6)
+    batch, _ = make_batch(tiny_town, idx, pre, True, settings, np.random.default_rng(0))
+    missing = ~batch.has_image | ~batch.has_points
+    assert missing.any() and not missing.all()
+    assert not (~batch.has_image & ~batch.has_points).any()
+    assert not batch.has_calib[missing].any()
+    assert torch.count_nonzero(batch.images[~batch.has_image]) == 0
+
+
+def test_without_dropout_and_degradation_batches_sample_as_before(tiny_town):
+    """Off, the new settings draw nothing from the generator: the shipped recipe's batches are unchanged."""
+    pre = PlaceNet(load_config("prfusion++", TINY)).preprocess_config
+    idx = np.arange(6)
+    off = _settings(modality_dropout=0.0, sensor_degradation=0.0)
+    rng_a, rng_b = np.random.default_rng(1), np.random.default_rng(1)
+    make_batch(tiny_town, idx, pre, True, off, rng_a)
+    for i in idx:  # the pre-issue-20 draws: calib dropout, then the augmentations
+        rng_b.random()
+        train_mod.augment_points(tiny_town.points[i], tiny_town.calib, rng_b)
+        train_mod.augment_image(tiny_town.images[i], rng_b)
+    assert rng_a.random() == rng_b.random()
+
+
+def test_modality_dropout_is_refused_for_a_model_that_needs_both_sensors():
+    import argparse
+
+    args = argparse.Namespace(modality_dropout=0.3)
+    with pytest.raises(ValueError, match="either sensor alone"):
+        training_settings(load_config("prfusion++"), args)
+    assert training_settings(load_config("prfusion++-robust"), args)["modality_dropout"] == 0.3
+    assert training_settings(load_config("late-fusion"), args)["modality_dropout"] == 0.3
+
+
+def test_pretrained_body_gets_its_own_learning_rate():
+    net = PlaceNet(load_config("prfusion++-robust", TINY))
+    groups = parameter_groups(net, _settings(image_lr_scale=0.1))
+    body = {id(p) for p in net.image_backbone.body.parameters()}
+    scaled = [g for g in groups if {id(p) for p in g["params"]} == body]
+    assert len(scaled) == 1 and scaled[0]["lr"] == pytest.approx(0.1 * TRAIN_DEFAULTS["lr"])
+    assert sum(len(g["params"]) for g in groups) == len(list(net.parameters()))
+    cnn = PlaceNet(load_config("prfusion++", TINY))
+    assert len(parameter_groups(cnn, _settings(image_lr_scale=0.1))) == 1
+
+
+def test_interrupted_run_resumes_mid_epoch_to_the_same_weights(tiny_town, tmp_path, monkeypatch):
+    config = load_config("prfusion++", ROBUST)
+    settings = _settings(checkpoint_every=1)
+    whole = tmp_path / "whole.pt"
+    meta = train(config, whole, settings, False, "test")
+    assert meta["epochs_done"] == 2 and len(meta["history"]) == 2
+
+    calls = {"n": 0}
+    real = train_mod.block_losses
+
+    def interrupt_at_step_5(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 5:  # epoch 2, step 2: the state saved after step 1 of epoch 2 is the last one
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    cut = tmp_path / "cut.pt"
+    monkeypatch.setattr(train_mod, "block_losses", interrupt_at_step_5)
+    with pytest.raises(KeyboardInterrupt):
+        train(config, cut, settings, False, "test")
+    state = torch.load(train_mod.resume_path(cut), weights_only=True)
+    assert state["epoch"] == 0 and state["partial"]["epoch"] == 1 and state["partial"]["step"] == 1
+    monkeypatch.setattr(train_mod, "block_losses", real)
+    resumed = train(config, cut, settings, True, "test")
+    assert resumed["epochs_done"] == 2
+    assert [h["loss"] for h in resumed["history"]] == [h["loss"] for h in meta["history"]]
+    a = torch.load(whole, weights_only=True)["state_dict"]
+    b = torch.load(cut, weights_only=True)["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
