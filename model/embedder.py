@@ -14,7 +14,7 @@ import torch
 
 from model.batch import collate
 from model.checkpoint import DEFAULT_CHECKPOINT, build_model, file_sha256, read_checkpoint
-from model.config import uses_calibration, uses_images, uses_points
+from model.config import CAMERA, LIDAR, sensor_sets, uses_calibration, uses_images, uses_points
 from model.geometry import Calibration
 from model.preprocess import FramePoints, PreparedFrame, PreprocessConfig, prepare_frame
 
@@ -50,6 +50,8 @@ class Embedder:
         self.preprocess_config = PreprocessConfig.from_dict(config["preprocess"])
         self._uses_images = uses_images(config)
         self._uses_points = uses_points(config)
+        # The sensor sets it answers from, the full set first (model.config.sensor_sets).
+        self.sensor_sets: tuple[tuple[str, ...], ...] = sensor_sets(config)
 
     @classmethod
     def load(cls, checkpoint: str | Path | None = None, device: str = "cpu") -> Embedder:
@@ -69,8 +71,25 @@ class Embedder:
         """Whether local (calibrated) fusion runs for a frame: False is PRFusion++'s no-rig fallback."""
         return self.uses_calibration and calib is not None
 
-    def prepare(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> PreparedFrame:
-        """Shared preprocessing of one frame; unused modalities are replaced by a blank stand-in."""
+    def sensors_used(self, has_image: bool, has_points: bool) -> tuple[str, ...]:
+        """The sensors a frame's descriptor comes from: those sent that this model reads. ValueError when
+        the model cannot answer without a sensor that is missing."""
+        sent = tuple(name for name, has in ((CAMERA, has_image), (LIDAR, has_points)) if has)
+        if sent not in self.sensor_sets:
+            missing = " and ".join(name for name in (CAMERA, LIDAR) if name not in sent) or "nothing"
+            answers = "; ".join(" + ".join(s) for s in self.sensor_sets)
+            raise ValueError(
+                f"model {self.variant} cannot answer without the {missing}: it answers from {answers}"
+            )
+        reads = {CAMERA: self._uses_images, LIDAR: self._uses_points}
+        return tuple(name for name in sent if reads[name])
+
+    def prepare(
+        self, image: np.ndarray | None, points: np.ndarray | None, calib: Calibration | None
+    ) -> PreparedFrame:
+        """Shared preprocessing of one frame; unused modalities are replaced by a blank stand-in, and a
+        missing sensor (None) is flagged for the network (``sensors_used`` says whether it can answer)."""
+        self.sensors_used(image is not None, points is not None)
         image = image if self._uses_images else _BLANK_IMAGE
         points = points if self._uses_points else _NO_POINTS
         calib = calib if self.uses_calibration else None
@@ -88,12 +107,13 @@ class Embedder:
 
     def embed(
         self,
-        images: Sequence[np.ndarray],
-        points: Sequence[np.ndarray],
+        images: Sequence[np.ndarray | None],
+        points: Sequence[np.ndarray | None],
         calibs: Sequence[Calibration | None],
     ) -> np.ndarray:
         """(B, descriptor_dim) float32 descriptors. images: H×W×3 uint8 RGB; points: N×3/N×4 in the
-        LiDAR frame; calibs: each frame's rig or None (LFM skipped for that frame)."""
+        LiDAR frame; calibs: each frame's rig or None (LFM skipped for that frame). An image or a scan may
+        be None (that sensor missing) where ``sensor_sets`` allows it."""
         if not (len(images) == len(points) == len(calibs)):
             raise ValueError(
                 f"embed needs as many images, point clouds and calibrations; got "

@@ -34,12 +34,13 @@ class APIError(Exception):
 
 @dataclass(frozen=True)
 class FramePayload:
-    """One frame ready to upload: file name + bytes of the image and the points."""
+    """One frame ready to upload: file name + bytes of the image and the points (a query may leave one
+    out: None, a camera-only or LiDAR-only query where the model answers one)."""
 
-    image_name: str
-    image: bytes
-    points_name: str
-    points: bytes
+    image_name: str | None
+    image: bytes | None
+    points_name: str | None
+    points: bytes | None
 
 
 def encode_image(image: ImageInput) -> tuple[str, bytes]:
@@ -71,13 +72,15 @@ def encode_points(points: PointsInput) -> tuple[str, bytes]:
     return "points.bin", bytes(points)
 
 
-def frame_payload(image: ImageInput, points: PointsInput) -> FramePayload:
-    image_name, image_bytes = encode_image(image)
-    points_name, points_bytes = encode_points(points)
+def frame_payload(image: ImageInput | None, points: PointsInput | None) -> FramePayload:
+    if image is None and points is None:
+        raise ValueError("a frame needs an image, points or both")
+    image_name, image_bytes = encode_image(image) if image is not None else (None, None)
+    points_name, points_bytes = encode_points(points) if points is not None else (None, None)
     return FramePayload(image_name, image_bytes, points_name, points_bytes)
 
 
-def _as_payload(frame: FramePayload | tuple[ImageInput, PointsInput]) -> FramePayload:
+def _as_payload(frame: FramePayload | tuple[ImageInput | None, PointsInput | None]) -> FramePayload:
     return frame if isinstance(frame, FramePayload) else frame_payload(*frame)
 
 
@@ -88,8 +91,10 @@ def _image_content_type(name: str) -> str:
 def _files(frames: Sequence[FramePayload], metas: Sequence[dict | None]) -> list[tuple[str, tuple]]:
     parts: list[tuple[str, tuple]] = []
     for frame, meta in zip(frames, metas, strict=True):
-        parts.append(("image", (frame.image_name, frame.image, _image_content_type(frame.image_name))))
-        parts.append(("points", (frame.points_name, frame.points, "application/octet-stream")))
+        if frame.image is not None and frame.image_name is not None:
+            parts.append(("image", (frame.image_name, frame.image, _image_content_type(frame.image_name))))
+        if frame.points is not None:
+            parts.append(("points", (frame.points_name, frame.points, "application/octet-stream")))
         if meta is not None:
             parts.append(("meta", (None, json.dumps(meta).encode(), "application/json")))
     return parts
@@ -218,8 +223,8 @@ class PRFusionClient:
 
     def query(
         self,
-        image: ImageInput,
-        points: PointsInput,
+        image: ImageInput | None,
+        points: PointsInput | None,
         k: int = 5,
         section: str | None = None,
         rig_id: str | None = None,
@@ -229,7 +234,7 @@ class PRFusionClient:
 
     def query_batch(
         self,
-        frames: Sequence[FramePayload | tuple[ImageInput, PointsInput]],
+        frames: Sequence[FramePayload | tuple[ImageInput | None, PointsInput | None]],
         k: int = 5,
         section: str | None = None,
         rig_id: str | None = None,
@@ -246,7 +251,10 @@ class PRFusionClient:
             body["section"] = section
         return self._json("POST", "/v1/query/descriptor", json=body)
 
-    def descriptor(self, image: ImageInput, points: PointsInput, rig_id: str | None = None) -> np.ndarray:
+    def descriptor(
+        self, image: ImageInput | None, points: PointsInput | None, rig_id: str | None = None
+    ) -> np.ndarray:
+        """The descriptor of a frame; ``image`` or ``points`` None for a one-sensor frame."""
         meta = {"rig_id": rig_id} if rig_id else {}
         answer = self._json("POST", "/v1/descriptors", files=_files([frame_payload(image, points)], [meta]))
         return np.asarray(answer["descriptor"], dtype=np.float32)
@@ -328,8 +336,8 @@ class AsyncPRFusionClient:
 
     async def query(
         self,
-        image: ImageInput,
-        points: PointsInput,
+        image: ImageInput | None,
+        points: PointsInput | None,
         k: int = 5,
         section: str | None = None,
         rig_id: str | None = None,
@@ -339,7 +347,7 @@ class AsyncPRFusionClient:
 
     async def query_batch(
         self,
-        frames: Sequence[FramePayload | tuple[ImageInput, PointsInput]],
+        frames: Sequence[FramePayload | tuple[ImageInput | None, PointsInput | None]],
         k: int = 5,
         section: str | None = None,
         rig_id: str | None = None,

@@ -34,10 +34,11 @@ class Limits:
 
 @dataclass
 class DecodedFrame:
-    """A validated frame: ``image`` H×W×3 uint8 RGB, ``points`` N×3 or N×4 float32 (all finite)."""
+    """A validated frame: ``image`` H×W×3 uint8 RGB, ``points`` N×3 or N×4 float32 (all finite); a query
+    frame may lack one of them (None: that sensor was not sent)."""
 
-    image: np.ndarray
-    points: np.ndarray
+    image: np.ndarray | None
+    points: np.ndarray | None
     frame_sha256: str
     dropped_points: int = 0
 

@@ -17,7 +17,7 @@ from fastapi import UploadFile
 from pydantic import BaseModel, ValidationError
 
 from model.geometry import Calibration, project_points
-from service.decode import DecodedFrame, Limits, decode_frame
+from service.decode import DecodedFrame, Limits, decode_frame, decode_image, decode_points, frame_sha256
 from service.problems import Problem
 from synth.rig import SYNTHTOWN_CALIBRATION
 
@@ -48,17 +48,43 @@ def parse_meta(text: str | None, model: type[M], what: str = "meta") -> M:
         raise Problem(422, "invalid-meta", f"{what}: {issues}") from err
 
 
-async def read_frame(
-    image: UploadFile, points: UploadFile, limits: Limits, executor: Executor | None = None, label: str = ""
+def decode_query_frame(
+    image_bytes: bytes | None, points_bytes: bytes | None, points_filename: str | None, limits: Limits
 ) -> DecodedFrame:
-    """Read both uploads and decode them on ``executor`` (the service's bounded CPU pool), off the
-    event loop; ``label`` prefixes errors in batches."""
-    image_bytes = await image.read()
-    points_bytes = await points.read()
+    """``decode_frame``, except that one part may be absent (None): a query from one sensor."""
+    if image_bytes is not None and points_bytes is not None:
+        return decode_frame(image_bytes, points_bytes, points_filename, limits)
+    image = decode_image(image_bytes, limits) if image_bytes is not None else None
+    points, dropped = None, 0
+    if points_bytes is not None:
+        points, dropped = decode_points(points_bytes, points_filename, limits)
+    return DecodedFrame(image, points, frame_sha256(image_bytes or b"", points_bytes or b""), dropped)
+
+
+def sensors_sent(frame: DecodedFrame) -> tuple[bool, bool]:
+    """(camera, LiDAR) present in a decoded frame."""
+    return frame.image is not None, frame.points is not None
+
+
+async def read_frame(
+    image: UploadFile | None,
+    points: UploadFile | None,
+    limits: Limits,
+    executor: Executor | None = None,
+    label: str = "",
+) -> DecodedFrame:
+    """Read the uploads and decode them on ``executor`` (the service's bounded CPU pool), off the
+    event loop; ``label`` prefixes errors in batches. A query may leave out the image or the points
+    (enrollment's routes require both)."""
+    if image is None and points is None:
+        raise Problem(422, "missing-sensor", f"{label + ': ' if label else ''}send an image, points or both")
+    image_bytes = await image.read() if image is not None else None
+    points_bytes = await points.read() if points is not None else None
+    filename = points.filename if points is not None else None
     loop = asyncio.get_running_loop()
     try:
         return await loop.run_in_executor(
-            executor, decode_frame, image_bytes, points_bytes, points.filename, limits
+            executor, decode_query_frame, image_bytes, points_bytes, filename, limits
         )
     except Problem as problem:
         if label:
@@ -67,9 +93,16 @@ async def read_frame(
 
 
 async def read_frames(
-    images: list[UploadFile], points: list[UploadFile], limits: Limits, executor: Executor | None = None
+    images: list[UploadFile] | None,
+    points: list[UploadFile] | None,
+    limits: Limits,
+    executor: Executor | None = None,
 ) -> list[DecodedFrame]:
-    """Decode a batch in parallel on the thread pool; a failure names the first bad frame by index."""
+    """Decode a batch in parallel on the thread pool; a failure names the first bad frame by index.
+    ``images`` or ``points`` None: a batch whose every frame lacks that sensor."""
+    count = len(images if images is not None else points or [])
+    images = images if images is not None else [None] * count
+    points = points if points is not None else [None] * count
     outcomes = await asyncio.gather(
         *(
             read_frame(im, pt, limits, executor, label=f"frame {i}")
@@ -125,5 +158,7 @@ def choose_rig(
     used_id = rig_id or DEFAULT_RIG_ID
     if not model_uses_calibration:
         return RigChoice(None, used_id, False, "the model does not use calibration")
+    if frame.image is None or frame.points is None:
+        return RigChoice(None, used_id, False, "a sensor is missing: no local fusion")
     fitted, note = fit_calibration(calib, frame)
     return RigChoice(fitted, used_id, fitted is not None, note)

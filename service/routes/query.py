@@ -26,8 +26,10 @@ from service.routes.schemas import (
 from service.state import ServiceState
 
 router = APIRouter(tags=["query"])
-ImageFile = File(description="PNG or JPEG camera image")
-PointsFile = File(description="LiDAR scan: .bin float32 N×4, .npy N×3/N×4, .pcd or .ply")
+ImageFile = File(description="PNG or JPEG camera image (leave it out for a LiDAR-only query)")
+PointsFile = File(
+    description="LiDAR scan: .bin float32 N×4, .npy N×3/N×4, .pcd or .ply (left out: a camera-only query)"
+)
 QUERY_META_EXAMPLE = '{"k": 5, "section": "town7-database", "rig_id": "default"}'
 READ_ERRORS = problem_responses(401, 403, 413, 422, 503)
 
@@ -39,6 +41,14 @@ def _ms(seconds: float) -> float:
 async def _rig(state: ServiceState, meta: QueryMeta, frame: DecodedFrame) -> RigChoice:
     stored = await state.rig(meta.rig_id)
     return choose_rig(meta.rig_id, stored, frame, state.embedder.uses_calibration)
+
+
+def _sensors(state: ServiceState, has_image: bool, has_points: bool) -> list[str]:
+    """The sensors the model reads from what was sent; 422 when it cannot answer without the missing one."""
+    try:
+        return list(state.embedder.sensors_used(has_image, has_points))
+    except ValueError as err:
+        raise Problem(422, "sensor-required", str(err)) from err
 
 
 def _finite(descriptor: np.ndarray) -> np.ndarray:
@@ -114,8 +124,8 @@ def _timings(started: float, decoded: float, embedded: float, done: float) -> di
     responses=READ_ERRORS,
 )
 async def query(
-    image: Annotated[UploadFile, ImageFile],
-    points: Annotated[UploadFile, PointsFile],
+    image: Annotated[UploadFile | None, ImageFile] = None,
+    points: Annotated[UploadFile | None, PointsFile] = None,
     meta: Annotated[
         str | None, Form(description="QueryMeta as JSON text", examples=[QUERY_META_EXAMPLE])
     ] = None,
@@ -123,6 +133,7 @@ async def query(
 ) -> QueryResponse:
     started = time.perf_counter()
     parsed = parse_meta(meta, QueryMeta)
+    sensors = _sensors(state, image is not None, points is not None)
     frame = await read_frame(image, points, state.limits, state.cpu_pool)
     rig = await _rig(state, parsed, frame)
     decoded = time.perf_counter()
@@ -134,6 +145,7 @@ async def query(
         results=results,
         lfm=rig.lfm,
         rig_id=rig.rig_id,
+        sensors=sensors,
         timing_ms=_timings(started, decoded, embedded, done),
     )
 
@@ -146,14 +158,24 @@ async def query(
     responses=READ_ERRORS,
 )
 async def query_batch(
-    image: Annotated[list[UploadFile], ImageFile],
-    points: Annotated[list[UploadFile], PointsFile],
+    image: Annotated[list[UploadFile] | None, ImageFile] = None,
+    points: Annotated[list[UploadFile] | None, PointsFile] = None,
     meta: Annotated[list[str] | None, Form(description="one QueryMeta JSON per frame, in order")] = None,
     state: ServiceState = Depends(ready_service),
 ) -> BatchQueryResponse:
+    """Every frame of a batch is sent the same way: an image and points each, or images only, or points only
+    (any other mix has unequal part counts: 422 batch-mismatch)."""
     started = time.perf_counter()
-    check_batch_counts(state, len(image), len(points), None if meta is None else len(meta))
-    texts = meta if meta is not None else [None] * len(image)
+    sensors = _sensors(state, image is not None, points is not None)
+    n_image, n_points = len(image or []), len(points or [])
+    frames_sent = n_image if image is not None else n_points
+    check_batch_counts(
+        state,
+        frames_sent,
+        n_points if points is not None else frames_sent,
+        None if meta is None else len(meta),
+    )
+    texts = meta if meta is not None else [None] * frames_sent
     metas = [parse_meta(text, QueryMeta, what=f"frame {i}: meta") for i, text in enumerate(texts)]
     frames = await read_frames(image, points, state.limits, state.cpu_pool)
     rigs = []
@@ -177,6 +199,7 @@ async def query_batch(
             BatchQueryItem(results=r, lfm=rig.lfm, rig_id=rig.rig_id)
             for r, rig in zip(results, rigs, strict=True)
         ],
+        sensors=sensors,
         timing_ms=_timings(started, decoded, embedded, done),
     )
 
@@ -215,14 +238,15 @@ async def query_descriptor(
     responses=READ_ERRORS,
 )
 async def descriptors(
-    image: Annotated[UploadFile, ImageFile],
-    points: Annotated[UploadFile, PointsFile],
+    image: Annotated[UploadFile | None, ImageFile] = None,
+    points: Annotated[UploadFile | None, PointsFile] = None,
     meta: Annotated[
         str | None, Form(description='optional {"rig_id": ...}', examples=['{"rig_id": "default"}'])
     ] = None,
     state: ServiceState = Depends(ready_service),
 ) -> DescriptorResponse:
     parsed = parse_meta(meta, QueryMeta)
+    sensors = _sensors(state, image is not None, points is not None)
     frame = await read_frame(image, points, state.limits, state.cpu_pool)
     rig = await _rig(state, parsed, frame)
     descriptor = _finite(await state.inference.embed(frame.image, frame.points, rig.calib))
@@ -231,5 +255,6 @@ async def descriptors(
         dim=int(descriptor.shape[0]),
         lfm=rig.lfm,
         rig_id=rig.rig_id,
+        sensors=sensors,
         checkpoint_sha256=state.embedder.checkpoint_sha256,
     )

@@ -123,6 +123,11 @@ class QueryResponse(BaseModel):
     results: list[QueryHit]
     lfm: bool = Field(description="True when the rig calibration fed the model's local fusion (PRFusion++)")
     rig_id: str | None = Field(None, description="the rig whose calibration was used")
+    sensors: list[str] | None = Field(
+        None,
+        examples=[["camera", "lidar"]],
+        description="the sensors the descriptor was computed from (camera, lidar); null: a descriptor query",
+    )
     timing_ms: dict[str, float] = Field(
         examples=[{"decode": 3.1, "descriptor": 38.0, "search": 0.4, "total": 42.0}]
     )
@@ -136,6 +141,7 @@ class BatchQueryItem(BaseModel):
 
 class BatchQueryResponse(BaseModel):
     queries: list[BatchQueryItem]
+    sensors: list[str] = Field(examples=[["camera", "lidar"]], description="the sensors of every frame")
     timing_ms: dict[str, float]
 
 
@@ -159,6 +165,7 @@ class DescriptorResponse(BaseModel):
     dim: int
     lfm: bool
     rig_id: str | None = None
+    sensors: list[str] = Field(examples=[["camera", "lidar"]], description="the sensors it comes from")
     checkpoint_sha256: str
 
 
