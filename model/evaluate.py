@@ -24,11 +24,37 @@ from model.recall import one_percent_n, recall_at_n, top1_hits
 from synth.frame import CONDITIONS, Dataset
 from synth.readers.synthtown import read_synthtown
 
+# What the query frames are given (``--query``): clean, the LiDAR degraded (fixed, seeded per frame; the
+# same families as model.augment's training degradations at fixed strengths, so not an unseen tier), or
+# one sensor missing. The database is always clean and complete.
+QUERY_MODES = ("clean", "lidar-mild", "lidar-severe", "no-lidar", "no-camera")
 
-def embed_run(embedder: Embedder, run, use_calib: bool) -> tuple[np.ndarray, np.ndarray]:
+
+def query_frame(image: np.ndarray, points: np.ndarray, mode: str, index: int):
+    """One query frame as ``mode`` gives it. lidar-mild: a third of the points kept at random.
+    lidar-severe: a quarter of the beams (0.5 deg elevation bands, every 4th), 25 m range, the front-left
+    90 deg sector occluded."""
+    if mode == "no-lidar":
+        return image, None
+    if mode == "no-camera":
+        return None, points
+    if mode == "clean":
+        return image, points
+    pts = np.asarray(points, dtype=np.float32)
+    if mode == "lidar-mild":
+        return image, pts[np.random.default_rng([7, index]).random(len(pts)) < 1 / 3]
+    elevation = np.degrees(np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1])))
+    azimuth = np.degrees(np.arctan2(pts[:, 1], pts[:, 0]))
+    in_range = np.linalg.norm(pts[:, :3], axis=1) <= 25.0
+    keep = (np.floor(elevation / 0.5).astype(np.int64) % 4 == 0) & in_range
+    return image, pts[keep & ~((azimuth >= 0) & (azimuth < 90))]
+
+
+def embed_run(embedder: Embedder, run, use_calib: bool, mode: str = "clean") -> tuple[np.ndarray, np.ndarray]:
     prepared = []
-    for frame in tqdm(run, desc=f"{embedder.variant} {run.name}", leave=False):
-        prepared.append(embedder.prepare(frame.image, frame.points, run.calib if use_calib else None))
+    for i, frame in enumerate(tqdm(run, desc=f"{embedder.variant} {run.name}", leave=False)):
+        image, points = query_frame(frame.image, frame.points, mode, i)
+        prepared.append(embedder.prepare(image, points, run.calib if use_calib else None))
     return embedder.embed_prepared(prepared), run.poses[:, :2]
 
 
@@ -66,10 +92,15 @@ class TownEmbeddings:
     threshold_m: float
 
 
-def embed_town(embedder: Embedder, dataset: Dataset, use_calib: bool = True) -> TownEmbeddings:
+def embed_town(
+    embedder: Embedder, dataset: Dataset, use_calib: bool = True, mode: str = "clean"
+) -> TownEmbeddings:
+    """``mode``: what the query frames are given (``QUERY_MODES``)."""
     db_desc, db_xy = embed_run(embedder, dataset.database_runs[0], use_calib)
     queries = [
-        QueryEmbeddings(run.name, run.condition, list(run.frame_ids), *embed_run(embedder, run, use_calib))
+        QueryEmbeddings(
+            run.name, run.condition, list(run.frame_ids), *embed_run(embedder, run, use_calib, mode)
+        )
         for run in dataset.query_runs
     ]
     return TownEmbeddings(dataset.name, db_desc, db_xy, queries, dataset.positive_threshold_m)
@@ -215,6 +246,13 @@ def main(argv: list[str] | None = None) -> int:
         "rows), for `python -m evaluation.paired`",
     )
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--query",
+        choices=QUERY_MODES,
+        default="clean",
+        help="what the query frames are given: clean, a degraded LiDAR, or one sensor missing (a checkpoint "
+        "that cannot answer so is skipped, with a note)",
+    )
     parser.add_argument("--blocks", action="store_true", help="also score each descriptor block on its own")
     parser.add_argument(
         "--block-weights",
@@ -235,8 +273,14 @@ def main(argv: list[str] | None = None) -> int:
         dataset = read_synthtown(dataset_dir)
         rows = []
         for path, embedder in zip(args.checkpoints, embedders, strict=True):
+            has_image, has_points = args.query != "no-camera", args.query != "no-lidar"
+            try:
+                embedder.sensors_used(has_image, has_points)
+            except ValueError as err:
+                print(f"{path}: skipped ({err})", file=sys.stderr)
+                continue
             for use_calib in (True, False) if args.no_rig_too and embedder.uses_calibration else (True,):
-                town = embed_town(embedder, dataset, use_calib)
+                town = embed_town(embedder, dataset, use_calib, args.query)
                 if args.hits and use_calib:
                     write_hits(args.hits / f"{path.stem}-{dataset.name}.json", path, embedder, town)
                 names = set(block_columns(embedder.config))

@@ -33,6 +33,7 @@ async def info(state: ServiceState = Depends(ready_service)) -> InfoResponse:
         descriptor_dim=embedder.descriptor_dim,
         checkpoint_sha256=embedder.checkpoint_sha256,
         uses_calibration=bool(embedder.uses_calibration),
+        sensor_sets=[list(sensors) for sensors in embedder.sensor_sets],
         index_backend=index_info.get("backend"),
         index_type=index_info.get("index_type"),
         places=places,

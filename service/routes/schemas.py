@@ -204,6 +204,10 @@ class InfoResponse(BaseModel):
     descriptor_dim: int = Field(examples=[384])
     checkpoint_sha256: str
     uses_calibration: bool
+    sensor_sets: list[list[str]] = Field(
+        examples=[[["camera", "lidar"], ["camera"], ["lidar"]]],
+        description="the sensor sets a query may come from (the others answer 422 sensor-required)",
+    )
     index_backend: str | None = Field(examples=["faiss"])
     index_type: str | None = Field(examples=["flat"])
     places: int

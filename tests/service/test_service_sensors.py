@@ -37,6 +37,7 @@ def _parts(frames, send_image: bool = True, send_points: bool = True) -> list[tu
 def test_one_sensor_queries_are_answered_and_say_which_sensor(robust_server):
     frames = [synthetic_frame(s) for s in (2000, 2001)]
     with PRFusionClient(robust_server.url, TOKENS["operator"]) as client:
+        assert client.info()["sensor_sets"] == [["camera", "lidar"], ["camera"], ["lidar"]]
         for i, frame in enumerate(frames):
             client.enroll(*frame, {"place_id": f"s-{i}", "section": "s", "x": 100.0 * i, "y": 0.0})
         full = client.query(*frames[0], k=2)
@@ -89,3 +90,4 @@ def test_a_model_that_needs_both_sensors_refuses_one_with_a_reason(live):
             client.query_batch([(image, None)], k=1)
         assert batch.value.status == 422 and "camera + lidar" in batch.value.detail
         assert client.query(image, points, k=1)["sensors"] == ["camera", "lidar"]
+        assert client.info()["sensor_sets"] == [["camera", "lidar"]]
