@@ -45,6 +45,8 @@ async def _rig(state: ServiceState, meta: QueryMeta, frame: DecodedFrame) -> Rig
 
 def _sensors(state: ServiceState, has_image: bool, has_points: bool) -> list[str]:
     """The sensors the model reads from what was sent; 422 when it cannot answer without the missing one."""
+    if not (has_image or has_points):
+        raise Problem(422, "missing-sensor", "send an image part, a points part or both")
     try:
         return list(state.embedder.sensors_used(has_image, has_points))
     except ValueError as err:

@@ -80,3 +80,17 @@ def test_a_frame_missing_a_sensor_gets_no_local_fusion(frames, calib):
     emb = _embedder("prfusion++", missing_sensor_path=True)
     image, _ = frames[0]
     np.testing.assert_array_equal(emb.embed([image], [None], [calib]), emb.embed([image], [None], [None]))
+
+
+def test_evaluation_query_modes_degrade_or_remove_the_query_sensor(frames):
+    from model.evaluate import query_frame
+
+    image, points = frames[0]
+    no_lidar = query_frame(image, points, "no-lidar", 0)
+    assert no_lidar[0] is image and no_lidar[1] is None
+    assert query_frame(image, points, "no-camera", 0)[0] is None
+    mild = query_frame(image, points, "lidar-mild", 3)[1]
+    assert 0.2 * len(points) < len(mild) < 0.5 * len(points)
+    np.testing.assert_array_equal(mild, query_frame(image, points, "lidar-mild", 3)[1])
+    severe = query_frame(image, points, "lidar-severe", 3)[1]
+    assert len(severe) < len(mild) and np.linalg.norm(severe[:, :3], axis=1).max() <= 25.0

@@ -64,7 +64,7 @@ def test_batch_sensors_and_mixed_batches(robust_server):
         refused = http.post("/v1/query/batch", files=mixed)
         assert refused.status_code == 422 and "batch-mismatch" in refused.json()["type"]
         nothing = http.post("/v1/query", data={"meta": "{}"})
-        assert nothing.status_code == 422
+        assert nothing.status_code == 422 and "missing-sensor" in nothing.json()["type"]
         described = http.post("/v1/descriptors", files=_parts(frames[:1], send_image=False))
         assert described.status_code == 200 and described.json()["sensors"] == ["lidar"]
 
