@@ -23,8 +23,6 @@ from model.network import PlaceNet
 from model.preprocess import prepare_frame
 from synth.rig import SYNTHTOWN_CALIBRATION
 
-skimage_data = pytest.importorskip("skimage.data")
-
 
 @pytest.fixture(scope="module")
 def classifier() -> EfficientNetLite0:
@@ -64,7 +62,9 @@ def _imagenet_input(image: np.ndarray) -> torch.Tensor:
 
 @pytest.mark.parametrize(("photo", "classes"), [("chelsea", range(281, 286)), ("coffee", [967])])
 def test_loaded_network_classifies_a_photograph(classifier, photo, classes):
-    """chelsea: a tabby cat (ImageNet 281-285); coffee: a cup of espresso (967)."""
+    """chelsea: a tabby cat (ImageNet 281-285); coffee: a cup of espresso (967). scikit-image (the dev
+    extra) ships the photographs."""
+    skimage_data = pytest.importorskip("skimage.data")
     with torch.no_grad():
         logits = classifier(_imagenet_input(getattr(skimage_data, photo)()))
     assert int(logits.argmax()) in classes
