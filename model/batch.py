@@ -27,13 +27,22 @@ class Batch:
     token_mask: torch.Tensor  # B×N bool, True for real tokens
     token_cell: torch.Tensor  # B×N int64 feature-grid cell, -1 for unseen or padding
     has_calib: torch.Tensor  # B bool: a rig was given (LFM runs only for these frames)
+    # B bool: False where the camera / the LiDAR is missing (the images row is a zero stand-in / one zero
+    # token stands in). None: every frame has both (the exported ONNX graph's inputs have no such flags).
+    has_image: torch.Tensor | None = None
+    has_points: torch.Tensor | None = None
 
     @property
     def size(self) -> int:
         return int(self.images.shape[0])
 
     def to(self, device: str | torch.device) -> Batch:
-        return Batch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        return Batch(
+            **{
+                f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device)
+                for f in fields(self)
+            }
+        )
 
 
 def collate(frames: Sequence[PreparedFrame]) -> Batch:

@@ -14,6 +14,7 @@ from torch import nn
 from model.backbones import ImageBackbone, PointBackbone
 from model.batch import Batch
 from model.config import ModelConfig
+from model.efficientnet import PretrainedImageBackbone
 from model.fusion import GlobalFusion, LocalFusion, NeuralDiffusion
 from model.layers import GeM
 from model.preprocess import PreprocessConfig
@@ -29,6 +30,14 @@ def descriptor_dim(config: ModelConfig) -> int:
     return config.channels * len(config.descriptor_blocks)
 
 
+def _presence(batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per frame, whether it has its image and its points (a Batch without the flags has both)."""
+    present = torch.ones_like(batch.has_calib)
+    has_image = present if batch.has_image is None else batch.has_image
+    has_points = present if batch.has_points is None else batch.has_points
+    return has_image, has_points
+
+
 class PlaceNet(nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
@@ -37,9 +46,13 @@ class PlaceNet(nn.Module):
         self.head = config.head
         self.preprocess_config: PreprocessConfig = config.preprocess
         self.descriptor_dim = descriptor_dim(config)
+        grid = self.preprocess_config.feature_grid
         if config.uses_images:
-            backbone = config.image_backbone
-            self.image_backbone = ImageBackbone(list(backbone.widths), backbone.out_norm)
+            if config.image_backbone_kind == "efficientnet-lite0":
+                self.image_backbone = PretrainedImageBackbone(c, config.image_cut_stride, grid)
+            else:
+                backbone = config.image_backbone
+                self.image_backbone = ImageBackbone(list(backbone.widths), backbone.out_norm)
             self.gem_2d = GeM()
             self.fc_2d = nn.Linear(c, c) if config.descriptor_fc else nn.Identity()
         if config.uses_points:
@@ -53,6 +66,11 @@ class PlaceNet(nn.Module):
             )
             self.gem_3d = GeM()
             self.fc_3d = nn.Linear(c, c) if config.descriptor_fc else nn.Identity()
+        self.missing_2d = self.missing_3d = None
+        if self.head == "fusion" and config.missing_sensor_path:
+            # Learned stand-ins for a missing sensor: one token per image-grid cell, one 3D token.
+            self.missing_2d = nn.Parameter(0.02 * torch.randn(1, grid[0] * grid[1], c))
+            self.missing_3d = nn.Parameter(0.02 * torch.randn(1, 1, c))
         self.gfm_in = self.gfm_out = self.lfm = self.ndm = None
         if self.head == "fusion":
             att = config.attention
@@ -67,7 +85,6 @@ class PlaceNet(nn.Module):
                 self.gfm_in = GlobalFusion(c, att, **gfm)
                 self.gfm_out = GlobalFusion(c, att, **gfm)
             if config.lfm:
-                grid = self.preprocess_config.feature_grid
                 self.lfm = LocalFusion(c, att, grid, config.lfm_window)
             if config.ndm:
                 nd = config.diffusion
@@ -98,11 +115,19 @@ class PlaceNet(nn.Module):
         mask = batch.token_mask
         f2d = self.image_backbone(batch.images)[0] if self.config.uses_images else None
         f3d = self.point_backbone(batch) if self.config.uses_points else None
+        has_calib = batch.has_calib
+        if self.missing_2d is not None and self.missing_3d is not None:
+            has_image, has_points = _presence(batch)
+            f2d = torch.where(has_image[:, None, None], f2d, self.missing_2d.expand_as(f2d))
+            stand_in = self.missing_3d * mask[..., None]
+            f3d = torch.where(has_points[:, None, None], f3d, stand_in)
+            # The LFM needs both sensors: a frame missing one gets no local fusion.
+            has_calib = has_calib & has_image & has_points
         if self.head == "fusion":
             if self.gfm_in is not None:
                 f2d, f3d, _ = self.gfm_in(f2d, f3d, mask)
             if self.lfm is not None:
-                f2d, f3d = self.lfm(f2d, f3d, batch.token_cell, mask, batch.has_calib)
+                f2d, f3d = self.lfm(f2d, f3d, batch.token_cell, mask, has_calib)
             if self.ndm is not None:
                 f2d = self.ndm(f2d)
             if self.gfm_out is not None:
@@ -113,6 +138,11 @@ class PlaceNet(nn.Module):
             parts.append(self.fc_2d(self.gem_2d(f2d)))
         if f3d is not None:
             parts.append(self.fc_3d(self.gem_3d(f3d, mask)))
+        if self.head == "late" and (batch.has_image is not None or batch.has_points is not None):
+            # A missing sensor's block is zero, so the (normalised) descriptor is the present block alone,
+            # unit length like any other: docs/MODEL.md § "Queries with one sensor missing".
+            has_image, has_points = _presence(batch)
+            parts = [parts[0] * has_image[:, None], parts[1] * has_points[:, None]]
         weights = self.config.block_weights
         if weights is not None:
             names = self.config.descriptor_blocks

@@ -62,6 +62,9 @@ class PreparedFrame:
     points: FramePoints
     token_cell: np.ndarray  # N int64: feature-grid cell (row * cols + col) of each token, -1 if unseen
     has_calib: bool
+    # False: that sensor is missing; the arrays are zero stand-ins the network replaces or ignores.
+    has_image: bool = True
+    has_points: bool = True
 
 
 def preprocess_image(image: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
@@ -266,15 +269,24 @@ def fit_rig(calib: Calibration, image: np.ndarray, points: np.ndarray) -> tuple[
 
 
 def prepare_frame(
-    image: np.ndarray, points: np.ndarray, calib: Calibration | None, cfg: PreprocessConfig
+    image: np.ndarray | None, points: np.ndarray | None, calib: Calibration | None, cfg: PreprocessConfig
 ) -> PreparedFrame:
-    """The whole shared preprocessing of one frame."""
-    frame_points = preprocess_points(points, cfg)
+    """The whole shared preprocessing of one frame. ``image`` or ``points`` None: that sensor is missing
+    (a zero image / the one-zero-token scan stand in, flagged so the network knows); a frame missing a
+    sensor has no calibrated fusion, so its rig is dropped."""
+    has_image, has_points = image is not None, points is not None
+    frame_points = preprocess_points(points, cfg) if has_points else _empty_points()
+    if not (has_image and has_points):
+        calib = None
     return PreparedFrame(
-        image=preprocess_image(image, cfg),
+        image=preprocess_image(image, cfg)
+        if has_image
+        else np.zeros((3, cfg.image_height, cfg.image_width), np.float32),
         points=frame_points,
         token_cell=project_tokens(frame_points.token_xyz, calib, cfg),
         has_calib=calib is not None,
+        has_image=has_image,
+        has_points=has_points,
     )
 
 
@@ -316,4 +328,6 @@ def collate_arrays(frames: Sequence[PreparedFrame]) -> dict[str, np.ndarray]:
         "token_mask": token_mask,
         "token_cell": token_cell,
         "has_calib": np.array([f.has_calib for f in frames], dtype=bool),
+        "has_image": np.array([f.has_image for f in frames], dtype=bool),
+        "has_points": np.array([f.has_points for f in frames], dtype=bool),
     }
