@@ -41,7 +41,7 @@ def test_train_reads_its_towns_by_path(tmp_path):
     )
     config = load_config("prfusion++")
     settings = training_settings(config, args)
-    assert settings["train_data"] == [str(kitti)] and settings["val_data"] == str(kitti)
+    assert settings.train_data == (str(kitti),) and settings.val_data == str(kitti)
     (town,), val_town = load_towns(settings)
     assert len(town) == len(val_town) == 8 and town.run_roles == ["database", "query"]
     recall = town_recall(PlaceNet(load_config("prfusion++", TINY)), val_town, calibrated=True)
