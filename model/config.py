@@ -26,6 +26,8 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 Head = Literal["fusion", "late", "image", "points"]
 # Fixed-step torchdiffeq solvers only: adaptive ones have unbounded inference cost.
+# The sensors of a query frame (``ModelConfig.sensor_sets``).
+CAMERA, LIDAR = "camera", "lidar"
 FIXED_STEP_SOLVERS = ("euler", "midpoint", "rk4", "explicit_adams", "implicit_adams")
 
 
@@ -206,6 +208,18 @@ class TrainingConfig(_Section):
     # Learning rate of the fusion modules (GFM, LFM, NDM) as a fraction of "lr". The authors train them at
     # 1e-4 against 1e-3 for the point backbone (their tools/options.py: fusion_lr, cloud_lr); 1 = one rate.
     fusion_lr_scale: float = 1.0
+    # Modality dropout: the fraction of training frames with one sensor removed (camera or LiDAR, half each),
+    # so the network learns its missing-sensor path (config ``missing_sensor_path``; late fusion needs none).
+    modality_dropout: float = 0.0
+    # The fraction of (complete) training frames with one sensor degraded (model.augment.degrade_points /
+    # degrade_image, half each): fewer beams, short range, occluded sector, point loss; dark, blur, dirt.
+    sensor_degradation: float = 0.0
+    # Learning rate of a pretrained image body (image_backbone_kind efficientnet-lite0) as a fraction of "lr"
+    # (0 = frozen); its new 1x1 projection trains at "lr".
+    image_lr_scale: float = 1.0
+    # Also save the resume state every N steps within an epoch (0: at epoch ends only), so a long run
+    # interrupted mid-epoch loses at most N steps.
+    checkpoint_every: int = 0
     seed: int = 0
     # Datasets given by path (any layout `open_dataset` reads) instead of the SynthTown seeds.
     train_data: tuple[str, ...] = ()
@@ -216,6 +230,13 @@ class TrainingConfig(_Section):
         overlap = set(self.train_seeds) & ({self.val_seed} | set(self.eval_seeds))
         if overlap:
             raise ValueError(f"training seeds {sorted(overlap)} are also validation/evaluation towns")
+        for name in ("modality_dropout", "sensor_degradation"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"training.{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if self.image_lr_scale < 0:
+            raise ValueError(f"training.image_lr_scale must be >= 0, got {self.image_lr_scale!r}")
+        if self.checkpoint_every < 0:
+            raise ValueError(f"training.checkpoint_every must be >= 0, got {self.checkpoint_every!r}")
 
 
 @dataclass(frozen=True)
@@ -234,6 +255,11 @@ class ModelConfig(_Section):
     channels: int = 128
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     image_backbone: ImageBackboneConfig = field(default_factory=ImageBackboneConfig)
+    # "cnn": the small CNN above, trained from scratch (every shipped checkpoint). "efficientnet-lite0": the
+    # ImageNet-pretrained EfficientNet-Lite0 of model/efficientnet.py cut at ``image_cut_stride`` (8 or 16)
+    # and projected to ``channels``; it expects preprocess image_mean / image_std 0.5 (its [-1, 1] input).
+    image_backbone_kind: Literal["cnn", "efficientnet-lite0"] = "cnn"
+    image_cut_stride: Literal[8, 16] = 8
     point_backbone: PointBackboneConfig = field(default_factory=PointBackboneConfig)
     attention: AttentionConfig = field(default_factory=AttentionConfig)
     gfm_tokens_2d: int = 16
@@ -265,6 +291,10 @@ class ModelConfig(_Section):
     # concatenation, so squared descriptor distances are the weighted sum of the blocks' own (unit)
     # distances; a block missing from the dict gets weight 0.
     block_weights: dict[str, float] | None = None
+    # True: the network has learned stand-ins for a missing camera (image tokens) and a missing LiDAR (one
+    # 3D token), trained with modality dropout (training setting ``modality_dropout``), so a fused model
+    # answers camera-only and LiDAR-only queries. False: a fused model needs both sensors.
+    missing_sensor_path: bool = False
     lfm_window: tuple[int, int] = (1, 1)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
@@ -282,8 +312,14 @@ class ModelConfig(_Section):
             raise ValueError(f"channels {self.channels} must be divisible by heads {self.attention.heads}")
         if self.preprocess.token_voxel_size_m < self.preprocess.voxel_size_m:
             raise ValueError("preprocess.token_voxel_size_m must be >= voxel_size_m")
-        if self.image_backbone.widths[-1] != self.channels:
+        if self.image_backbone_kind == "cnn" and self.image_backbone.widths[-1] != self.channels:
             raise ValueError("image_backbone.widths[-1] must equal channels")
+        answers = self.sensor_sets
+        if self.training.modality_dropout > 0 and not ((CAMERA,) in answers and (LIDAR,) in answers):
+            raise ValueError(
+                f"training.modality_dropout needs a model that answers either sensor alone (late fusion, or "
+                f"a fused model with missing_sensor_path); {self.variant} answers {answers}"
+            )
 
     @classmethod
     def from_stored(cls, data: dict) -> ModelConfig:
@@ -314,6 +350,19 @@ class ModelConfig(_Section):
     def uses_calibration(self) -> bool:
         return self.head == "fusion" and self.lfm
 
+    @property
+    def sensor_sets(self) -> tuple[tuple[str, ...], ...]:
+        """The sensor sets a model answers queries from, the full set first. A one-sensor model answers a
+        frame that also has the other sensor (ignored); late fusion answers either sensor alone (the missing
+        block zeroed, model/network.py); a fused model only if trained with its missing-sensor path."""
+        if self.head == "image":
+            return ((CAMERA, LIDAR), (CAMERA,))
+        if self.head == "points":
+            return ((CAMERA, LIDAR), (LIDAR,))
+        if self.head == "late" or self.missing_sensor_path:
+            return ((CAMERA, LIDAR), (CAMERA,), (LIDAR,))
+        return ((CAMERA, LIDAR),)
+
 
 # Keys added after checkpoints were shipped, with the behaviour those checkpoints were trained with. A
 # stored config lacking "training" gets the defaults: the recipe a checkpoint was trained with is its
@@ -326,6 +375,9 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "fusion_zero_init": False,
     "block_weights": None,
     "gfm_unit_tokens": False,
+    "image_backbone_kind": "cnn",
+    "image_cut_stride": 8,
+    "missing_sensor_path": False,
 }
 
 
