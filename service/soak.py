@@ -121,7 +121,7 @@ class ServerProcess:
         """Seconds until /readyz answered 200; raises naming the log when the server died or stalled."""
         started = time.monotonic()
         while time.monotonic() - started < timeout:
-            if self.proc is None or self.proc.poll() is not None:
+            if not self.alive():
                 raise RuntimeError(f"prfusion serve exited before it was ready; see {self.log_path}")
             try:
                 if httpx.get(f"{self.url}/readyz", timeout=2).status_code == 200:
@@ -158,6 +158,135 @@ class ServerProcess:
                 self.proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 self.kill()
+
+
+class ForkParent:
+    """A process that has imported the service once and forks a fresh server per start.
+
+    A kill -9 cycle then costs no Python/torch import nor model load (9-12 s and 2 s on the loaded
+    2-core box), which is what makes a 1000-kill soak fit in about an hour. Each child is a whole
+    server (app, store opened after the fork, the parent's model shared copy-on-write, in-process
+    inference: no worker processes to spawn); SIGKILL of the child is the same crash for the store as
+    SIGKILL of ``prfusion serve``.
+    """
+
+    def __init__(self, checkpoint: Path | None, log_path: Path, env: dict | None = None) -> None:
+        environment = {
+            **os.environ,
+            "PRFUSION_API_KEYS": f"admin:{SOAK_TOKEN}",
+            "PRFUSION_LOG_LEVEL": "warning",
+            "PRFUSION_TORCH_THREADS": "1",
+            "PRFUSION_INFERENCE_PROCESSES": "false",
+            "PRFUSION_WORKERS": "1",
+            "PYTHONPATH": str(REPO),
+            **(env or {}),
+        }
+        if checkpoint is not None:
+            environment["PRFUSION_CHECKPOINT"] = str(checkpoint)
+        with open(log_path, "ab") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", "from service.soak import _fork_parent_main; _fork_parent_main()"],
+                env=environment,
+                cwd=REPO,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=log,
+                text=True,
+            )
+        self.lock = threading.Lock()
+
+    def fork(self, port: int, data_dir: Path, log_path: Path) -> int:
+        with self.lock:
+            assert self.proc.stdin is not None and self.proc.stdout is not None
+            self.proc.stdin.write(f"{port}\t{data_dir}\t{log_path}\n")
+            self.proc.stdin.flush()
+            line = self.proc.stdout.readline()
+        if not line.strip().isdigit():
+            raise RuntimeError(f"the fork parent did not start a server (answered {line!r})")
+        return int(line)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=30)
+
+
+def _fork_parent_main() -> None:
+    """Body of :class:`ForkParent`'s process: import once, then one forked server per input line."""
+    import uvicorn
+
+    import index.store
+    import model.embedder  # what the server's loader would import after the fork
+    from index.threads import configure_threads
+    from service.app import create_app
+    from service.observability import configure_logging
+    from service.settings import Settings
+
+    del index.store
+    # The model is loaded once here and shared copy-on-write: what a cycle kills and restarts is the
+    # process that holds the store (and serves with that model), which is what the ledger checks.
+    embedder = model.embedder.Embedder.load(os.environ.get("PRFUSION_CHECKPOINT") or None)
+    signal.signal(signal.SIGCHLD, signal.SIG_IGN)  # children are reaped by the kernel
+    for line in sys.stdin:
+        port, data_dir, log_path = line.rstrip("\n").split("\t")
+        pid = os.fork()
+        if pid == 0:
+            signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+            log_fd = os.open(log_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            os.dup2(log_fd, 2)
+            os.dup2(os.open(os.devnull, os.O_RDWR), 0)
+            os.dup2(os.open(os.devnull, os.O_RDWR), 1)
+            try:
+                settings = Settings(port=int(port), data_dir=Path(data_dir))
+                configure_logging(settings.log_level)
+                configure_threads(settings.torch_threads or 1, settings.faiss_threads or None)
+                app = create_app(settings, embedder_factory=lambda _settings: embedder)
+                uvicorn.run(app, host="127.0.0.1", port=settings.port, log_config=None, access_log=False)
+            finally:
+                os._exit(0)
+        print(pid, flush=True)
+
+
+class ForkedServer(ServerProcess):
+    """A :class:`ServerProcess` whose process is forked by a :class:`ForkParent`."""
+
+    def __init__(self, parent: ForkParent, data_dir: Path, log_path: Path) -> None:
+        super().__init__(data_dir, None, log_path)
+        self.parent = parent
+        self.pid: int | None = None
+
+    def start(self) -> ForkedServer:
+        self.port = free_port()
+        self.pid = self.parent.fork(self.port, self.data_dir, self.log_path)
+        return self
+
+    def alive(self) -> bool:
+        if self.pid is None:
+            return False
+        try:
+            with open(f"/proc/{self.pid}/stat") as stat:
+                return stat.read().split(") ", 1)[1][0] != "Z"
+        except (FileNotFoundError, IndexError):
+            return False
+
+    def rss_bytes(self) -> int:
+        return psutil.Process(self.pid).memory_info().rss if self.alive() else 0
+
+    def kill(self) -> None:
+        if self.pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, signal.SIGKILL)
+            deadline = time.monotonic() + 30
+            while self.alive() and time.monotonic() < deadline:
+                time.sleep(0.01)
+
+    def stop(self) -> None:
+        if self.pid is not None and self.alive():
+            os.kill(self.pid, signal.SIGTERM)
+            deadline = time.monotonic() + 30
+            while self.alive() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            self.kill()
 
 
 def stored_place_ids(client: httpx.Client) -> set[str]:
@@ -200,6 +329,7 @@ class CrashReport:
     in_flight_partial: int = 0
     self_queries: int = 0
     self_query_misses: int = 0
+    server_errors: int = 0  # 5xx answers to the enrollers (a bad frame must be a 4xx)
     ready_s_max: float = 0.0
     ready_s: list[float] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
@@ -209,7 +339,15 @@ class CrashReport:
         return not self.problems
 
 
-def _enroller(server: ServerProcess, ledger: Ledger, name: str, seeds, batch: int, stop: threading.Event):
+def _enroller(
+    server: ServerProcess,
+    ledger: Ledger,
+    name: str,
+    seeds,
+    batch: int,
+    stop: threading.Event,
+    report: CrashReport,
+):
     """Enroll batches until the server dies; 1 batch in 4 carries a bad frame and must be refused whole."""
     rng = random.Random(name)
     with httpx.Client(base_url=server.url, headers=server.headers, timeout=30) as client:
@@ -238,6 +376,7 @@ def _enroller(server: ServerProcess, ledger: Ledger, name: str, seeds, batch: in
                 elif 400 <= response.status_code < 500:
                     ledger.refused.update(ids)
                 else:
+                    report.server_errors += 1
                     ledger.in_flight.append(ids)  # a 5xx promises nothing; checked as all-or-nothing
             n += 1
 
@@ -296,6 +435,7 @@ def crash_cycles(
     progress: bool = False,
     ledger: Ledger | None = None,
     id_prefix: str = "",
+    fork_parent: ForkParent | None = None,
 ) -> CrashReport:
     """``kills`` cycles of start -> verify -> concurrent batch enrollment -> SIGKILL, then a final verify.
 
@@ -315,7 +455,12 @@ def crash_cycles(
                 value = next(seeds)
             yield value
 
-    server = ServerProcess(data_dir, checkpoint, data_dir.parent / f"{data_dir.name}-serve.log", env)
+    log_path = data_dir.parent / f"{data_dir.name}-serve.log"
+    server = (
+        ForkedServer(fork_parent, data_dir, log_path)
+        if fork_parent is not None
+        else ServerProcess(data_dir, checkpoint, log_path, env)
+    )
     try:
         for cycle in tqdm(range(kills + 1), desc="kill -9 cycles", disable=not progress):
             server.start()
@@ -336,7 +481,7 @@ def crash_cycles(
             threads = [
                 threading.Thread(
                     target=_enroller,
-                    args=(server, ledger, f"{id_prefix}k{cycle}c{c}", next_seed(), batch, stop),
+                    args=(server, ledger, f"{id_prefix}k{cycle}c{c}", next_seed(), batch, stop, report),
                     daemon=True,
                 )
                 for c in range(clients)
@@ -475,39 +620,93 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data-dir", type=Path, help="scratch data directory (default: a temporary one)")
     parser.add_argument("--out", type=Path, default=Path("soak.json"), help="JSON report (default soak.json)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--kills",
+        type=int,
+        default=0,
+        help="crash-only soak: this many kill -9 cycles under enrollment load (no time limit, no load "
+        "phase); the JSON report is rewritten after every round of 5",
+    )
+    parser.add_argument(
+        "--fork",
+        action="store_true",
+        help="restart each killed server by fork from one pre-imported parent (in-process inference) "
+        "instead of a new `prfusion serve`: no import cost per kill",
+    )
 
 
 def soak(args: argparse.Namespace, data_dir: Path) -> dict:
-    """Half the time under load on one server, the other half in kill -9 cycles on the same data."""
+    """Half the time under load on one server, the other half in kill -9 cycles on the same data
+    (with ``--kills N``: only the kill -9 cycles, N of them)."""
     budget = args.minutes * 60
     started = time.monotonic()
-    server = ServerProcess(data_dir, args.checkpoint, data_dir.parent / "soak-serve.log").start()
-    try:
-        ready = server.wait_ready()
-        load = run_load(server, max(budget / 2 - ready, 5.0), clients=args.clients)
-    finally:
-        server.stop()
+    load = LoadReport()
+    if not args.kills:
+        server = ServerProcess(data_dir, args.checkpoint, data_dir.parent / "soak-serve.log").start()
+        try:
+            ready = server.wait_ready()
+            load = run_load(server, max(budget / 2 - ready, 5.0), clients=args.clients)
+        finally:
+            server.stop()
     report, ledger = CrashReport(), Ledger()
     part_no = 0
-    while time.monotonic() - started < budget and report.ok:
+    parent = ForkParent(args.checkpoint, data_dir.parent / "fork-parent.log") if args.fork else None
+
+    def more() -> bool:
+        if args.kills:
+            return report.kills < args.kills
+        return time.monotonic() - started < budget
+
+    while more() and report.ok:
         part_no += 1
-        part = crash_cycles(
-            data_dir, args.checkpoint, 5, seed=args.seed + part_no, ledger=ledger, id_prefix=f"r{part_no}"
-        )
-        for name in ("kills", "in_flight_batches", "in_flight_partial", "self_queries", "self_query_misses"):
+        try:
+            part = crash_cycles(
+                data_dir,
+                args.checkpoint,
+                5,
+                seed=args.seed + part_no,
+                ledger=ledger,
+                id_prefix=f"r{part_no}",
+                fork_parent=parent,
+            )
+        except BaseException:
+            if parent is not None:
+                parent.close()
+            raise
+        for name in (
+            "kills",
+            "in_flight_batches",
+            "in_flight_partial",
+            "self_queries",
+            "self_query_misses",
+            "server_errors",
+        ):
             setattr(report, name, getattr(report, name) + getattr(part, name))
         for name in ("places_acked", "places_found", "places_refused", "refused_found", "batches_acked"):
             setattr(report, name, getattr(part, name))  # the ledger is cumulative
         report.ready_s += part.ready_s
         report.problems += part.problems
         print(
-            f"  {report.kills} kills so far, {report.places_found}/{report.places_acked} acknowledged found",
+            f"  {report.kills} kills so far, {report.places_found}/{report.places_acked} acknowledged found, "
+            f"{report.refused_found} refused present, {report.server_errors} 5xx "
+            f"({time.monotonic() - started:.0f} s)",
             flush=True,
         )
+        if args.kills:  # a long run: keep what it has measured so far on disk
+            args.out.write_text(json.dumps(_result(args, load, report, time.monotonic() - started), indent=2))
+    if parent is not None:
+        parent.close()
+    return _result(args, load, report, time.monotonic() - started)
+
+
+def _result(args: argparse.Namespace, load: LoadReport, report: CrashReport, seconds: float) -> dict:
     report.ready_s_max = max(report.ready_s, default=0.0)
     crash = asdict(report) | {"ok": report.ok}
     return {
         "minutes": args.minutes,
+        "kills_asked": args.kills,
+        "restarts": "fork of a pre-imported parent" if args.fork else "prfusion serve subprocess",
+        "seconds": round(seconds, 1),
         "machine": f"{os.cpu_count()}-core CPU",
         "load": asdict(load) | {"rss_growth": round(load.rss_growth, 3)},
         "crash": crash,
@@ -523,13 +722,16 @@ def main(args: argparse.Namespace) -> int:
         result = soak(args, data_dir)
     load, crash = result["load"], result["crash"]
     args.out.write_text(json.dumps(result, indent=2))
-    ok = crash["ok"] and load["server_errors"] == 0 and load["places_lost"] == 0
+    ok = crash["ok"] and crash["server_errors"] == 0 and load["server_errors"] == 0
+    ok = ok and load["places_lost"] == 0 and (not args.kills or crash["kills"] >= args.kills)
+    minutes = result["seconds"] / 60 if args.kills else args.minutes
     print(
-        f"soak {args.minutes:g} min: load {load['requests']} requests, {load['server_errors']} 5xx, "
+        f"soak {minutes:.3g} min: load {load['requests']} requests, {load['server_errors']} 5xx, "
         f"{load['transport_errors']} transport errors, {load['places_lost']}/{load['places_acked']} acked "
         f"places lost, RSS x{load['rss_growth']:.2f}; crash {crash['kills']} kills, "
         f"{crash['places_found']}/{crash['places_acked']} acknowledged found, "
-        f"{crash['refused_found']} refused present, ready <= {crash['ready_s_max']:.1f} s "
+        f"{crash['refused_found']} refused present, {crash['server_errors']} 5xx, "
+        f"ready <= {crash['ready_s_max']:.1f} s "
         f"-> {'OK' if ok else 'FAILED'}; wrote {args.out}"
     )
     return 0 if ok else 1
