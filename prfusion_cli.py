@@ -14,6 +14,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("evaluation.cli", "evaluate a running service on a dataset over HTTP"),
     "bench": ("evaluation.bench", "benchmarks: model | index | http; report rewrites docs/BENCHMARKS.md"),
     "soak": ("service.soak", "long load + crash run against a real server; prints figures, writes JSON"),
+    "fuzz": ("service.fuzz", "generated inputs over every route and upload format against a real server"),
 }
 
 

@@ -15,6 +15,7 @@ as surely as a damaged index.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -51,8 +52,8 @@ def write_snapshot(path: Path, header: SnapshotHeader, payload: bytes | memoryvi
     """Write atomically: temp file in the same directory, fsync, rename over ``path``, fsync the dir.
 
     A crash at any point leaves either the old snapshot or the new one at ``path``, never a mix; a
-    stale temp file may remain and is removed by :func:`remove_stale_temps`. ``payload`` is written
-    from its buffer (no copy: a large index is gigabytes).
+    failed write removes its temp file, a crash may leave one, removed by :func:`remove_stale_temps`.
+    ``payload`` is written from its buffer (no copy: a large index is gigabytes).
     """
     body = memoryview(payload).cast("B")
     header_json = json.dumps(header.__dict__, sort_keys=True).encode()
@@ -60,13 +61,18 @@ def write_snapshot(path: Path, header: SnapshotHeader, payload: bytes | memoryvi
     hasher.update(body)
     prefix = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(header_json), body.nbytes, hasher.digest())
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as handle:
-        handle.write(prefix)
-        handle.write(header_json)
-        handle.write(body)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as handle:
+            handle.write(prefix)
+            handle.write(header_json)
+            handle.write(body)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:  # disk full, I/O error: do not leave a partial temp file taking the space
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
     fsync_dir(path.parent)
 
 

@@ -55,6 +55,8 @@ from index.types import (
 logger = logging.getLogger("prfusion.index")
 
 SNAPSHOT_FILENAME = "index.snapshot"
+SNAPSHOT_BACKOFF_S = 30.0  # first wait after a failed periodic snapshot, doubled up to the max
+SNAPSHOT_BACKOFF_MAX_S = 900.0
 LOCK_FILENAME = "store.lock"
 MAX_PAGE = 1000
 _SQL_CHUNK = 500  # host parameters per IN (...) query
@@ -150,6 +152,8 @@ class PlaceStore:
         self.dim = int(dim)
         self.checkpoint_sha256 = checkpoint_sha256
         self.snapshot_every = int(snapshot_every)
+        self._snapshot_retry_at = 0.0  # monotonic time before which no periodic snapshot is tried
+        self._snapshot_backoff_s = 0.0
         self._config = AnnConfig(
             flat_max=flat_max,
             ann=ann,
@@ -763,14 +767,25 @@ class PlaceStore:
         }
 
     def _maybe_snapshot(self) -> None:
-        if self.snapshot_every > 0 and self._last_seq - self._snapshot_seq >= self.snapshot_every:
-            try:
-                self._snapshot_locked()
-            except StorageUnavailableError:
-                # The places are committed; a missing snapshot only makes the next start slower.
-                logger.warning(
-                    "periodic snapshot failed; the index will be replayed at next start", exc_info=True
-                )
+        if self.snapshot_every <= 0 or self._last_seq - self._snapshot_seq < self.snapshot_every:
+            return
+        if time.monotonic() < self._snapshot_retry_at:
+            return  # the last attempt failed: wait out the backoff instead of retrying on every add
+        try:
+            self._snapshot_locked()
+        except StorageUnavailableError:
+            # The places are committed; a missing snapshot only makes the next start slower.
+            self._snapshot_backoff_s = min(
+                SNAPSHOT_BACKOFF_MAX_S, max(SNAPSHOT_BACKOFF_S, 2 * self._snapshot_backoff_s)
+            )
+            self._snapshot_retry_at = time.monotonic() + self._snapshot_backoff_s
+            logger.warning(
+                "periodic snapshot failed; next try in %.0f s, the index will be replayed at next start",
+                self._snapshot_backoff_s,
+                exc_info=True,
+            )
+        else:
+            self._snapshot_backoff_s = 0.0
 
     def rebuild(self) -> dict:
         """Rebuild the index from SQLite (drops tombstones, re-picks the type), then snapshot it."""

@@ -2,7 +2,9 @@
 
 The lifespan starts loading the model and the store in the background (``/readyz`` is 503 until
 both are loaded) and closes them at shutdown. Middleware, outermost first: request id + metrics +
-access log, then the streaming body-size limit, so even a 413 is logged and counted.
+access log (and the 500 answer of an unexpected error), then the request guard (auth, media type,
+body size and deadline, before the body is read: service/limits.py), so even a 401 or 413 is logged
+and counted. The OpenAPI document is completed by service/contract.py.
 """
 
 from __future__ import annotations
@@ -12,9 +14,11 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from service.limits import BodySizeLimitMiddleware
+from service.contract import install_contract
+from service.limits import RequestGuardMiddleware
+from service.memory import TrimAfterLargeRequests
 from service.observability import RequestContextMiddleware
-from service.problems import ProblemBody, install_problem_handlers
+from service.problems import install_problem_handlers
 from service.routes import health, info, places, query, rigs
 from service.settings import Settings
 from service.state import (
@@ -62,25 +66,17 @@ def create_app(
     install_problem_handlers(app)
     for module in (health, info, rigs, places, query):
         app.include_router(module.router)
-    app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
-    app.add_middleware(RequestContextMiddleware, metrics=state.metrics)
-    _register_problem_schema(app)
+    app.add_middleware(TrimAfterLargeRequests)
+    app.add_middleware(
+        RequestGuardMiddleware,
+        keyring=state.keyring,
+        routes=app.router.routes,
+        max_body_bytes=settings.max_body_bytes,
+        max_json_bytes=settings.max_json_bytes,
+        body_timeout_s=settings.body_timeout_s,
+    )
+    pages = (app.openapi_url, app.docs_url, app.redoc_url, app.swagger_ui_oauth2_redirect_url)
+    own_pages = frozenset(p for p in pages if p)
+    app.add_middleware(RequestContextMiddleware, metrics=state.metrics, own_pages=own_pages)
+    install_contract(app, state)
     return app
-
-
-def _register_problem_schema(app: FastAPI) -> None:
-    """Make sure ProblemBody is a named component even if no route listed it."""
-    original = app.openapi
-
-    def openapi() -> dict:
-        if app.openapi_schema is None:
-            schema = original()
-            components = schema.setdefault("components", {}).setdefault("schemas", {})
-            components.setdefault("ProblemBody", ProblemBody.model_json_schema())
-            schema.setdefault("components", {})["securitySchemes"] = {
-                "bearer": {"type": "http", "scheme": "bearer"}
-            }
-            app.openapi_schema = schema
-        return app.openapi_schema
-
-    app.openapi = openapi  # type: ignore[method-assign]

@@ -78,6 +78,12 @@ def main(args: argparse.Namespace) -> int:
         )
         return 2
 
+    from service.decode import set_opencv_pixel_limit  # before anything imports cv2
+    from service.memory import limit_arenas
+
+    set_opencv_pixel_limit(settings.max_image_side)
+    limit_arenas(2)  # before the thread pools start: memory freed by a large request goes back
+
     import uvicorn
 
     from index.threads import available_cores, configure_threads
@@ -89,12 +95,27 @@ def main(args: argparse.Namespace) -> int:
     if not keys:
         log.warning("no API keys configured: every request is served as admin (loopback only)")
     app = create_app(settings, on_ready=on_ready)
-    uvicorn.run(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_config=None,
-        access_log=False,
-        timeout_graceful_shutdown=10,
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_config=None,
+            access_log=False,
+            timeout_graceful_shutdown=10,
+            limit_concurrency=settings.max_connections,  # 503 beyond: a flood cannot exhaust memory
+            timeout_keep_alive=settings.keep_alive_s,
+            h11_max_incomplete_event_size=64 * 1024,  # request line + headers
+        )
     )
-    return 0
+    fatal: list[str] = []
+
+    def stop_on_fatal(reason: str) -> None:
+        """Loading failed (service/state.py): say why in one line and end the process."""
+        fatal.append(reason)
+        print(f"prfusion serve: {reason}; exiting", file=sys.stderr, flush=True)
+        server.should_exit = True
+
+    app.state.service.on_fatal = stop_on_fatal
+    server.run()
+    return 3 if fatal else 0

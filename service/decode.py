@@ -1,23 +1,40 @@
 """Upload decoding: images (PNG/JPEG) and point clouds (.bin, .npy, .pcd, .ply) into model inputs.
 
 Every check that can run on a header runs before the full decode, so a 100k x 100k PNG or a
-"500 million point" header is refused without allocating for it. Every failure is a
-:class:`~service.problems.Problem` (422) whose detail says what to change.
+"500 million point" header is refused without allocating for it. OpenCV's own pixel limit is set
+to the service's (``OPENCV_IO_MAX_IMAGE_PIXELS``, read once when cv2 is first imported) in case a
+header ever tells this parser something else than it tells the decoder. A decoded image is resized
+to the model's input at once, so only small frames travel on to the inference workers. Every
+failure is a :class:`~service.problems.Problem` (422) whose detail says what to change.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+import os
 import struct
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
-import numpy as np
+DEFAULT_MAX_IMAGE_SIDE = 4096
 
-from service.problems import Problem
+
+def set_opencv_pixel_limit(max_image_side: int) -> bool:
+    """Make OpenCV refuse images over ``max_image_side²`` pixels; False when cv2 was imported already
+    (the limit is read at import: the CLI calls this before importing the app)."""
+    os.environ["OPENCV_IO_MAX_IMAGE_PIXELS"] = str(max_image_side * max_image_side)
+    return "cv2" not in sys.modules
+
+
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(DEFAULT_MAX_IMAGE_SIDE * DEFAULT_MAX_IMAGE_SIDE))
+
+import cv2  # noqa: E402  (after the pixel limit is in the environment)
+import numpy as np  # noqa: E402
+
+from service.problems import Problem  # noqa: E402
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 NPY_MAGIC = b"\x93NUMPY"
@@ -26,20 +43,31 @@ POINT_SUFFIXES = (".bin", ".npy", ".pcd", ".ply")
 
 @dataclass(frozen=True)
 class Limits:
-    max_image_side: int = 4096
+    max_image_side: int = DEFAULT_MAX_IMAGE_SIDE
     min_image_side: int = 16
     max_points: int = 500_000
     min_points: int = 64
+    max_request_pixels: int = 2**27  # decoded pixels of all images of one request (from headers)
+    resize_to: tuple[int, int] | None = None  # (width, height) of the model input, once it is loaded
+    max_range_m: float | None = None  # the model's point range: points beyond it are not usable
 
 
 @dataclass
 class DecodedFrame:
-    """A validated frame: ``image`` H×W×3 uint8 RGB, ``points`` N×3 or N×4 float32 (all finite)."""
+    """A validated frame: ``image`` H×W×3 uint8 RGB, ``points`` N×3 or N×4 float32 (all finite).
+
+    ``source_size`` is the (width, height) of the image as uploaded when ``image`` was resized."""
 
     image: np.ndarray
     points: np.ndarray
     frame_sha256: str
     dropped_points: int = 0
+    source_size: tuple[int, int] | None = None
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) of the image as recorded: what a rig's intrinsics describe."""
+        return self.source_size or (int(self.image.shape[1]), int(self.image.shape[0]))
 
 
 def frame_sha256(image_bytes: bytes, points_bytes: bytes) -> str:
@@ -57,37 +85,85 @@ def _bad(slug: str, detail: str) -> Problem:
 # --------------------------------------------------------------------------- images
 
 
+_JPEG_STANDALONE = {0x01, *range(0xD0, 0xD8)}  # TEM, RST0-7: no length field
+_JPEG_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # DHT, JPG and DAC share the range
+
+
+class _Malformed(Exception):
+    """The header cannot be trusted; the message says why."""
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    """(width, height) of the JPEG's one frame header, walking the segments as libjpeg does: fill
+    bytes (0xFF runs) before a marker are skipped; the walk ends at the first scan (SOS), where a
+    progressive or multi-scan file has announced its only frame. No frame header, two of them, or
+    bytes that are not a marker where one must be, and the file is refused."""
+    sizes: list[tuple[int, int]] = []
+    pos = 2
+    while True:
+        if pos >= len(data) or data[pos] != 0xFF:
+            raise _Malformed("bytes where a JPEG marker must be")
+        while pos < len(data) and data[pos] == 0xFF:  # fill bytes, then the marker code
+            pos += 1
+        if pos >= len(data):
+            raise _Malformed("the JPEG ends inside a marker")
+        marker = data[pos]
+        pos += 1
+        if marker in _JPEG_STANDALONE:
+            continue
+        if marker in (0x00, 0xD8, 0xD9):
+            raise _Malformed(f"unexpected JPEG marker 0x{marker:02X} before the first scan")
+        if pos + 2 > len(data):
+            raise _Malformed("the JPEG ends inside a segment length")
+        (length,) = struct.unpack(">H", data[pos : pos + 2])
+        if length < 2 or pos + length > len(data):
+            raise _Malformed("a JPEG segment length runs past the file")
+        if marker in _JPEG_SOF:
+            if length < 8:
+                raise _Malformed("a JPEG frame header is too short")
+            height, width = struct.unpack(">HH", data[pos + 3 : pos + 7])
+            sizes.append((int(width), int(height)))
+        elif marker == 0xDA:  # start of scan: entropy-coded data follows
+            if len(sizes) != 1:
+                raise _Malformed(f"{len(sizes)} JPEG frame headers before the first scan; one is allowed")
+            return sizes[0]
+        pos += length
+
+
 def image_size_from_header(data: bytes) -> tuple[int, int] | None:
-    """(width, height) read from a PNG IHDR or a JPEG SOF marker; None when the header is not found."""
+    """(width, height) read from a PNG IHDR or a JPEG frame header; None when the header is malformed."""
     if data.startswith(PNG_SIGNATURE):
         if len(data) < 24 or data[12:16] != b"IHDR":
             return None
         width, height = struct.unpack(">II", data[16:24])
         return int(width), int(height)
     if data[:2] == b"\xff\xd8":
-        pos = 2
-        while pos + 4 <= len(data):
-            if data[pos] != 0xFF:
-                return None
-            marker = data[pos + 1]
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # standalone markers
-                pos += 2
-                continue
-            (length,) = struct.unpack(">H", data[pos + 2 : pos + 4])
-            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                if pos + 9 > len(data):
-                    return None
-                height, width = struct.unpack(">HH", data[pos + 5 : pos + 9])
-                return int(width), int(height)
-            if length < 2:
-                return None
-            pos += 2 + length
-        return None
+        try:
+            return _jpeg_size(data)
+        except _Malformed:
+            return None
     return None
 
 
+def declared_pixels(data: bytes) -> int:
+    """Pixels an image's header announces (0 when it has none: such a file is refused unread)."""
+    size = image_size_from_header(data)
+    return 0 if size is None else size[0] * size[1]
+
+
+def check_pixel_budget(images: list[bytes], limits: Limits) -> None:
+    """Refuse a request whose images announce more pixels in all than one request may decode."""
+    total = sum(declared_pixels(data) for data in images)
+    if total > limits.max_request_pixels:
+        raise _bad(
+            "too-many-pixels",
+            f"the images of this request announce {total} pixels in all; at most {limits.max_request_pixels} "
+            "are decoded per request: send fewer or smaller frames per batch",
+        )
+
+
 def decode_image(data: bytes, limits: Limits) -> np.ndarray:
-    """PNG/JPEG bytes -> H×W×3 uint8 RGB, refusing oversized images from their header."""
+    """PNG/JPEG bytes -> H×W×3 uint8 RGB at its own size, refusing oversized images from their header."""
     if not data:
         raise _bad("invalid-image", "image: the file is empty; send a PNG or JPEG")
     if not (data.startswith(PNG_SIGNATURE) or data[:2] == b"\xff\xd8"):
@@ -159,6 +235,17 @@ def decode_points(data: bytes, filename: str | None, limits: Limits) -> tuple[np
             f"points: {len(points)} valid points after dropping {dropped} non-finite rows; "
             f"at least {limits.min_points} are needed",
         )
+    if limits.max_range_m is not None:
+        # what the model's range crop keeps (model/preprocess.py clean_points): finite, not at the origin
+        with np.errstate(over="ignore"):
+            distance = np.linalg.norm(points[:, :3].astype(np.float64), axis=1)
+        usable = int(((distance <= limits.max_range_m) & (distance > 1e-3)).sum())
+        if usable < limits.min_points:
+            raise _bad(
+                "too-few-points",
+                f"points: {usable} of {len(points)} finite points lie within {limits.max_range_m:g} m of the "
+                f"sensor (the model's range); at least {limits.min_points} are needed",
+            )
     return points, dropped
 
 
@@ -351,9 +438,21 @@ def _decode_open3d(data: bytes, fmt: str, limits: Limits) -> np.ndarray:
     return xyz
 
 
+def fit_to_model_input(image: np.ndarray, limits: Limits) -> tuple[np.ndarray, tuple[int, int] | None]:
+    """The image area-resized to the model input (as the model's preprocessing would do), and its
+    original (width, height); unchanged, with None, when it is not larger than the input."""
+    if limits.resize_to is None:
+        return image, None
+    width, height = limits.resize_to
+    source = (int(image.shape[1]), int(image.shape[0]))
+    if source[0] <= width and source[1] <= height:
+        return image, None
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA), source
+
+
 def decode_frame(
     image_bytes: bytes, points_bytes: bytes, points_filename: str | None, limits: Limits
 ) -> DecodedFrame:
-    image = decode_image(image_bytes, limits)
+    image, source_size = fit_to_model_input(decode_image(image_bytes, limits), limits)
     points, dropped = decode_points(points_bytes, points_filename, limits)
-    return DecodedFrame(image, points, frame_sha256(image_bytes, points_bytes), dropped)
+    return DecodedFrame(image, points, frame_sha256(image_bytes, points_bytes), dropped, source_size)

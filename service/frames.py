@@ -7,7 +7,6 @@ validates a frame the same way.
 from __future__ import annotations
 
 import asyncio
-import json
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import TypeVar
@@ -17,7 +16,7 @@ from fastapi import UploadFile
 from pydantic import BaseModel, ValidationError
 
 from model.geometry import Calibration, project_points
-from service.decode import DecodedFrame, Limits, decode_frame
+from service.decode import DecodedFrame, Limits, check_pixel_budget, decode_frame
 from service.problems import Problem
 from synth.rig import SYNTHTOWN_CALIBRATION
 
@@ -26,21 +25,21 @@ DEFAULT_RIG_ID = "default"
 _PROJECTION_SAMPLE = 20_000
 
 
-def parse_meta(text: str | None, model: type[M], what: str = "meta") -> M:
-    """``meta`` form text -> model; 422 naming the field when the JSON or a value is wrong."""
-    if text is None or not text.strip():
-        data: object = {}
-    else:
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise Problem(
-                422, "invalid-meta", f"{what}: not valid JSON ({err.msg} at position {err.pos})"
-            ) from err
-    if not isinstance(data, dict):
-        raise Problem(422, "invalid-meta", f"{what}: must be a JSON object, got {type(data).__name__}")
+MAX_META_BYTES = 16 * 1024
+
+
+def parse_meta(text: str | None, model: type[M], what: str = "meta", max_bytes: int = MAX_META_BYTES) -> M:
+    """``meta`` form text -> model; 422 naming the field when the JSON or a value is wrong.
+
+    Parsed by pydantic's JSON parser in strict mode, which bounds nesting depth and number size, so
+    every malformed meta (100000 brackets, a 5000-digit integer, ``"5"`` for a number) is a 422, never
+    a RecursionError. Absent, empty or JSON ``null``: no meta (the defaults)."""
+    if text is None or not text.strip() or text.strip() == "null":
+        return model.model_validate({})
+    if len(text) > max_bytes:
+        raise Problem(422, "invalid-meta", f"{what}: {len(text)} characters; at most {max_bytes}")
     try:
-        return model.model_validate(data)
+        return model.model_validate_json(text, strict=True)
     except ValidationError as err:
         issues = "; ".join(
             f"{'.'.join(str(p) for p in e['loc']) or what}: {e['msg']}" for e in err.errors(include_url=False)
@@ -55,11 +54,21 @@ async def read_frame(
     event loop; ``label`` prefixes errors in batches."""
     image_bytes = await image.read()
     points_bytes = await points.read()
+    check_pixel_budget([image_bytes], limits)
+    return await _decode(image_bytes, points_bytes, points.filename, limits, executor, label)
+
+
+async def _decode(
+    image_bytes: bytes,
+    points_bytes: bytes,
+    filename: str | None,
+    limits: Limits,
+    executor: Executor | None,
+    label: str,
+) -> DecodedFrame:
     loop = asyncio.get_running_loop()
     try:
-        return await loop.run_in_executor(
-            executor, decode_frame, image_bytes, points_bytes, points.filename, limits
-        )
+        return await loop.run_in_executor(executor, decode_frame, image_bytes, points_bytes, filename, limits)
     except Problem as problem:
         if label:
             problem.detail = f"{label}: {problem.detail}"
@@ -69,11 +78,16 @@ async def read_frame(
 async def read_frames(
     images: list[UploadFile], points: list[UploadFile], limits: Limits, executor: Executor | None = None
 ) -> list[DecodedFrame]:
-    """Decode a batch in parallel on the thread pool; a failure names the first bad frame by index."""
+    """Decode a batch in parallel on the thread pool; a failure names the first bad frame by index.
+
+    The pixels all images announce are checked against the request's budget before any is decoded."""
+    image_bytes = [await image.read() for image in images]
+    points_bytes = [await cloud.read() for cloud in points]
+    check_pixel_budget(image_bytes, limits)
     outcomes = await asyncio.gather(
         *(
-            read_frame(im, pt, limits, executor, label=f"frame {i}")
-            for i, (im, pt) in enumerate(zip(images, points, strict=True))
+            _decode(im, pt, cloud.filename, limits, executor, label=f"frame {i}")
+            for i, (im, pt, cloud) in enumerate(zip(image_bytes, points_bytes, points, strict=True))
         ),
         return_exceptions=True,
     )
@@ -104,7 +118,7 @@ def rig_calibration(rig_id: str | None, stored: dict | None) -> Calibration:
 
 def fit_calibration(calib: Calibration, frame: DecodedFrame) -> tuple[Calibration | None, str]:
     """The rig adapted to the uploaded image size, or None (with the reason) when it cannot be used."""
-    height, width = frame.image.shape[:2]
+    width, height = frame.image_size  # as recorded, before the resize to the model input
     k = calib.intrinsics
     if (width, height) != (k.width, k.height):
         sx, sy = width / k.width, height / k.height

@@ -19,10 +19,12 @@ from typing import Any
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.metrics import ServiceMetrics
+from service.problems import problem_response
 
 request_id_var: contextvars.ContextVar[str | None] = contextvars.ContextVar("request_id", default=None)
 _REQUEST_ID = re.compile(r"^[A-Za-z0-9._-]{8,128}$")
 access_log = logging.getLogger("prfusion.access")
+log = logging.getLogger("prfusion.service")
 
 
 class JsonFormatter(logging.Formatter):
@@ -61,24 +63,32 @@ def configure_logging(level: str = "info") -> None:
     logging.getLogger("uvicorn.access").disabled = True
 
 
-def route_template(scope: Scope, status: int) -> str:
+def route_template(scope: Scope, own_pages: frozenset[str] = frozenset()) -> str:
     """The matched route's path template (``/v1/places/{place_id}``), so metrics do not explode by id.
 
-    FastAPI's own pages (/openapi.json, /docs) carry no route object; they keep their path, while
-    unknown paths (404s) are pooled as ``unmatched``."""
+    FastAPI's own pages (/openapi.json, /docs) carry no route object and keep their fixed path;
+    everything else without a route (404s, 405s, trailing-slash redirects) is pooled as
+    ``unmatched``: a label value is never taken from the raw path."""
     route = scope.get("route")
     path = getattr(route, "path", None)
     if isinstance(path, str):
         return path
-    return str(scope.get("path")) if status < 400 else "unmatched"
+    raw = scope.get("path")
+    return raw if raw in own_pages else "unmatched"
 
 
 class RequestContextMiddleware:
-    """Assigns the request id, times the request, records metrics and writes the access log line."""
+    """Assigns the request id, times the request, records metrics and writes the access log line.
 
-    def __init__(self, app: ASGIApp, metrics: ServiceMetrics) -> None:
+    An exception no handler turned into an answer is logged here, while the request id is still
+    set, and answered with a 500 problem that carries the id (header and body)."""
+
+    def __init__(
+        self, app: ASGIApp, metrics: ServiceMetrics, own_pages: frozenset[str] = frozenset()
+    ) -> None:
         self.app = app
         self.metrics = metrics
+        self.own_pages = own_pages
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -90,11 +100,13 @@ class RequestContextMiddleware:
         token = request_id_var.set(request_id)
         started = time.perf_counter()
         status = 500
+        response_started = False
 
         async def send_with_id(message: Message) -> None:
-            nonlocal status
+            nonlocal status, response_started
             if message["type"] == "http.response.start":
                 status = message["status"]
+                response_started = True
                 headers = list(message.get("headers", []))
                 headers.append((b"x-request-id", request_id.encode()))
                 message = {**message, "headers": headers}
@@ -102,9 +114,19 @@ class RequestContextMiddleware:
 
         try:
             await self.app(scope, receive, send_with_id)
+        except Exception:
+            log.exception("unhandled error", extra={"event": "unhandled_error", "request_id": request_id})
+            status = 500
+            if not response_started:
+                await problem_response(
+                    500,
+                    "internal-error",
+                    "the server failed on this request; report the request_id to the operator",
+                    request_id=request_id,
+                )(scope, receive, send_with_id)
         finally:
             elapsed = time.perf_counter() - started
-            route = route_template(scope, status)
+            route = route_template(scope, self.own_pages)
             self.metrics.observe_request(scope["method"], route, status, elapsed)
             client = scope.get("client")
             access_log.info(

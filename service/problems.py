@@ -8,6 +8,7 @@ so a client only ever has to parse one error shape.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable, Iterator
 from http import HTTPStatus
 from typing import Any
 
@@ -16,6 +17,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import BaseRoute, Match
 
 from index.types import ConflictError, DescriptorMismatchError, StorageUnavailableError, StoreError
 
@@ -96,6 +98,7 @@ _HTTP_SLUGS = {
     405: "method-not-allowed",
     409: "conflict",
     413: "payload-too-large",
+    408: "request-timeout",
     415: "unsupported-media-type",
     503: "unavailable",
 }
@@ -126,6 +129,26 @@ def _describe_validation(errors: list[dict[str, Any]]) -> tuple[str, list[dict[s
     return "; ".join(parts) or "the request is invalid", cleaned
 
 
+def api_routes(routes: Iterable[BaseRoute]) -> Iterator[BaseRoute]:
+    """Every route of an app, with those of included routers (FastAPI keeps them nested)."""
+    for route in routes:
+        included = getattr(route, "original_router", None)
+        if included is not None:
+            yield from api_routes(included.routes)
+        else:
+            yield route
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route serves on this path (Starlette names only the first route's)."""
+    methods: set[str] = set()
+    for route in api_routes(request.app.router.routes):
+        match, _ = route.matches(request.scope)
+        if match != Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+    return sorted(methods)
+
+
 def install_problem_handlers(app: FastAPI) -> None:
     """Route every error through :func:`problem_response`."""
 
@@ -153,16 +176,16 @@ def install_problem_handlers(app: FastAPI) -> None:
         detail = exc.detail if isinstance(exc.detail, str) else _title(status)
         if status == 404 and detail == "Not Found":
             detail = f"no route {request.url.path}; see /docs for the API"
-        elif status == 405 and detail == "Method Not Allowed":
-            detail = f"{request.method} is not allowed on {request.url.path}"
+        headers = dict(exc.headers or {})
+        if status == 405:
+            allowed = allowed_methods(request)
+            headers["Allow"] = ", ".join(allowed)
+            if detail == "Method Not Allowed":
+                detail = f"{request.method} is not allowed on {request.url.path}; allowed: {headers['Allow']}"
         elif status == 400 and "parsing the body" in detail:
             detail = "the request body could not be parsed; send multipart/form-data or JSON as documented"
         return problem_response(
-            status,
-            _HTTP_SLUGS.get(status, "error"),
-            detail,
-            request_id=_request_id(request),
-            headers=dict(exc.headers or {}),
+            status, _HTTP_SLUGS.get(status, "error"), detail, request_id=_request_id(request), headers=headers
         )
 
     @app.exception_handler(StoreError)

@@ -38,6 +38,17 @@ class Settings(BaseSettings):
     min_points: int = Field(64, ge=1)
     max_batch: int = Field(64, ge=1, le=1024)  # frames per batch request
     max_k: int = Field(100, ge=1)
+    # Hardening (issue 18): what one request may cost before it is refused.
+    max_json_bytes: int = Field(2 * MiB, ge=1024)  # JSON bodies (descriptor query, rigs): 65536 floats fit
+    # Decoded pixels per request, summed over its images from their headers: 8 frames of 4096 x 4096,
+    # or 64 of 1920 x 1080.
+    max_request_pixels: int = Field(2**27, ge=256)
+    body_timeout_s: float = Field(60.0, gt=0)  # the whole body must arrive within this (slow clients: 408)
+    max_connections: int = Field(256, ge=1)  # uvicorn limit_concurrency: 503 beyond it
+    keep_alive_s: float = Field(5.0, gt=0)  # idle keep-alive connections are closed after this
+    # A checkpoint or store that cannot be loaded ends the process (one line on stderr, exit 3);
+    # False: keep serving 503 (the behaviour before issue 18).
+    exit_on_load_failure: bool = True
 
     # Inference: a micro-batching queue in front of the model.
     micro_batch_size: int = Field(8, ge=1)

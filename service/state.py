@@ -13,6 +13,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from typing import Any, Protocol, TypeVar
 
 import numpy as np
@@ -79,6 +80,7 @@ class ServiceState:
             min_image_side=settings.min_image_side,
             max_points=settings.max_points,
             min_points=settings.min_points,
+            max_request_pixels=settings.max_request_pixels,
         )
         self._embedder_factory = embedder_factory
         self._store_factory = store_factory
@@ -93,7 +95,10 @@ class ServiceState:
             max_workers=settings.preprocess_workers, thread_name_prefix="prfusion-preprocess"
         )
         self.ready = threading.Event()
-        self.load_error: str | None = None
+        self.load_error: str | None = None  # for the log and admins (/v1/info): may name paths
+        # Called with a one-line reason when loading failed and settings.exit_on_load_failure is set:
+        # the CLI prints it and stops uvicorn (exit 3). None (tests, embedding): keep answering 503.
+        self.on_fatal: Callable[[str], None] | None = None
         self.rigs: dict[str, dict] = {}
         self._loader: threading.Thread | None = None
 
@@ -105,12 +110,18 @@ class ServiceState:
 
     def _load(self) -> None:
         started = time.perf_counter()
+        stage = f"cannot load the checkpoint {self._checkpoint_name()}"
         try:
             embedder = self._embedder_factory(self.settings)
+            stage = f"cannot open the place store in {self.settings.data_dir}"
             loading_store = self.store_pool.submit(self._store_factory, self.settings, embedder)
+            stage = "cannot start the inference workers"
             self.model_processes = self._start_model_processes(embedder)
+            stage = f"cannot open the place store in {self.settings.data_dir}"
             store = loading_store.result()
+            stage = "cannot start serving"
             self.embedder, self.store = embedder, store
+            self.limits = self._model_limits(embedder)
             batch = max(1, min(self.settings.micro_batch_size, int(getattr(embedder, "max_batch", 64) or 64)))
             staged = hasattr(embedder, "prepare") and hasattr(embedder, "embed_prepared")
             in_processes = bool(self.model_processes)
@@ -133,9 +144,14 @@ class ServiceState:
                     log.exception("startup hook failed; serving without it", extra={"event": "hook_failed"})
             places = self.store_pool.submit(store.count).result()
             self.metrics.places.set(places)
-        except Exception as err:  # stays not-ready; /readyz says why
-            self.load_error = f"{type(err).__name__}: {err}"
-            log.exception("loading model or index failed", extra={"event": "load_failed"})
+        except Exception as err:  # stays not-ready (503); admins see why in /v1/info, or the process ends
+            reason = " ".join(f"{type(err).__name__}: {err}".split())  # one line
+            self.load_error = f"{stage}: {reason}"
+            if self.on_fatal is not None and self.settings.exit_on_load_failure:
+                log.debug("loading failed", exc_info=True)
+                self.on_fatal(self.load_error)
+            else:
+                log.exception("loading model or index failed", extra={"event": "load_failed"})
             return
         self.ready.set()
         self.metrics.ready.set(1)
@@ -148,6 +164,25 @@ class ServiceState:
                 "places": places,
                 "load_s": round(time.perf_counter() - started, 2),
             },
+        )
+
+    def _checkpoint_name(self) -> str:
+        if self.settings.checkpoint is not None:
+            return str(self.settings.checkpoint)
+        from model.checkpoint import DEFAULT_CHECKPOINT
+
+        return str(DEFAULT_CHECKPOINT)
+
+    def _model_limits(self, embedder: EmbedderLike) -> Limits:
+        """The limits with the model's input size and point range: images are resized to it right after
+        decoding, and points beyond the range do not count as usable."""
+        config = getattr(embedder, "preprocess_config", None)
+        if config is None:  # a test double
+            return self.limits
+        return replace(
+            self.limits,
+            resize_to=(int(config.image_width), int(config.image_height)),
+            max_range_m=float(config.max_range_m),
         )
 
     def _start_model_processes(self, embedder: EmbedderLike) -> list[Any]:
@@ -196,7 +231,8 @@ class ServiceState:
             raise Problem(
                 503,
                 "load-failed",
-                f"loading the model or index failed: {self.load_error}; fix it and restart",
+                "the model or the place store could not be loaded; the reason is in the server log "
+                "(and in /v1/info for an admin); fix it and restart",
             )
         raise Problem(
             503,

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path, PurePath
 from typing import Any
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 
-from service.problems import problem_responses
-from service.routes.deps import ready_service, require_admin, require_reader
+from service.problems import Problem, problem_responses
+from service.routes.deps import ready_service, require_admin, require_reader, service_state
 from service.routes.schemas import InfoResponse
 from service.state import ServiceState
 
@@ -21,7 +22,10 @@ router = APIRouter(tags=["info"])
     dependencies=[Depends(require_reader)],
     responses=problem_responses(401, 403, 503),
 )
-async def info(state: ServiceState = Depends(ready_service)) -> InfoResponse:
+async def info(request: Request, state: ServiceState = Depends(service_state)) -> InfoResponse:
+    if not state.ready.is_set() and state.load_error and getattr(request.state, "role", None) == "admin":
+        raise Problem(503, "load-failed", f"{state.load_error}; fix it and restart")  # admins only
+    state.require_ready()
     index_info: dict[str, Any] = await state.in_store(state.store.info)
     places = int(index_info.get("places", await state.refresh_places()))
     state.metrics.places.set(places)
@@ -36,7 +40,7 @@ async def info(state: ServiceState = Depends(ready_service)) -> InfoResponse:
         index_backend=index_info.get("backend"),
         index_type=index_info.get("index_type"),
         places=places,
-        index=_json_safe(index_info),
+        index=_json_safe(index_info, state.settings.data_dir),
         limits={
             "max_body_bytes": settings.max_body_bytes,
             "max_image_side": limits.max_image_side,
@@ -55,7 +59,7 @@ async def info(state: ServiceState = Depends(ready_service)) -> InfoResponse:
     responses=problem_responses(401, 403, 503),
 )
 async def snapshot(state: ServiceState = Depends(ready_service)) -> dict[str, Any]:
-    return _json_safe(await state.in_store(state.store.snapshot))
+    return _json_safe(await state.in_store(state.store.snapshot), state.settings.data_dir)
 
 
 @router.post(
@@ -65,17 +69,27 @@ async def snapshot(state: ServiceState = Depends(ready_service)) -> dict[str, An
     responses=problem_responses(401, 403, 503),
 )
 async def rebuild(state: ServiceState = Depends(ready_service)) -> dict[str, Any]:
-    return _json_safe(await state.in_store(state.store.rebuild))
+    return _json_safe(await state.in_store(state.store.rebuild), state.settings.data_dir)
 
 
-def _json_safe(value: Any) -> Any:
-    """Store info may hold paths or numpy scalars; make it plain JSON."""
+def _json_safe(value: Any, data_dir: Path) -> Any:
+    """Store info may hold paths or numpy scalars; make it plain JSON. Paths come out relative to the
+    data directory (a client has no business knowing where the server keeps its files)."""
     if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
+        return {str(k): _json_safe(v, data_dir) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+        return [_json_safe(v, data_dir) for v in value]
+    if isinstance(value, PurePath) or (isinstance(value, str) and value.startswith("/")):
+        return _relative(Path(value), data_dir)
     if isinstance(value, (str, int, float, bool)) or value is None:
         return value
     if hasattr(value, "item"):
         return value.item()
     return str(value)
+
+
+def _relative(path: Path, data_dir: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(data_dir.resolve()))
+    except ValueError:
+        return path.name if path.is_absolute() else str(path)

@@ -11,6 +11,7 @@ from fastapi import APIRouter, Depends, File, Form, UploadFile
 from index.types import Hit
 from service.decode import DecodedFrame
 from service.frames import RigChoice, choose_rig, parse_meta, read_frame, read_frames
+from service.jsonbody import OffLoopJSONRoute
 from service.problems import Problem, problem_responses
 from service.routes.deps import ready_service, require_reader
 from service.routes.places import check_batch_counts
@@ -25,7 +26,7 @@ from service.routes.schemas import (
 )
 from service.state import ServiceState
 
-router = APIRouter(tags=["query"])
+router = APIRouter(tags=["query"], route_class=OffLoopJSONRoute)  # JSON bodies parsed off the loop
 ImageFile = File(description="PNG or JPEG camera image")
 PointsFile = File(description="LiDAR scan: .bin float32 N×4, .npy N×3/N×4, .pcd or .ply")
 QUERY_META_EXAMPLE = '{"k": 5, "section": "town7-database", "rig_id": "default"}'

@@ -6,13 +6,14 @@ from fastapi import APIRouter, Depends, Path, Response
 
 from model.geometry import Calibration
 from service.frames import DEFAULT_RIG_ID
+from service.jsonbody import OffLoopJSONRoute
 from service.problems import Problem, problem_responses
 from service.routes.deps import not_found, ready_service, require_operator, require_reader
 from service.routes.schemas import ID_PATTERN, RigIn, RigOut
 from service.state import ServiceState
 from synth.rig import SYNTHTOWN_CALIBRATION
 
-router = APIRouter(tags=["rigs"])
+router = APIRouter(tags=["rigs"], route_class=OffLoopJSONRoute)  # JSON bodies parsed off the loop
 RigId = Path(pattern=ID_PATTERN, description="rig name; 'default' is the SynthTown rig unless replaced")
 
 

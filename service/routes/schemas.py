@@ -3,13 +3,43 @@
 from __future__ import annotations
 
 import math
+import re
+import unicodedata
 from datetime import datetime
+from typing import Annotated
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 ID_PATTERN = r"^[A-Za-z0-9._-]{1,128}$"
-SECTION_PATTERN = r"^[^/\x00-\x1f\x7f]{1,128}$"  # any name that can sit in a URL path segment
+REFUSED_CATEGORIES = ("Cc", "Cf", "Zl", "Zp")  # controls, format (bidi overrides, zero-width), separators
+
+
+def _refused_ranges() -> str:
+    """A regex character class body of every code point in REFUSED_CATEGORIES, as literal characters
+    (no ``\\u``/``\\p`` escapes: Python's re, pydantic's Rust regex and OpenAPI clients read them alike)."""
+    ranges: list[tuple[int, int]] = []
+    # Planes 0, 1 and 14 hold every such code point (2-13 are CJK or unassigned, 15-16 private use).
+    for code in (*range(0x20000), *range(0xE0000, 0xF0000)):
+        if 0xD800 <= code <= 0xDFFF or unicodedata.category(chr(code)) not in REFUSED_CATEGORIES:
+            continue
+        if ranges and ranges[-1][1] == code - 1:
+            ranges[-1] = (ranges[-1][0], code)
+        else:
+            ranges.append((code, code))
+    return "".join(chr(a) if a == b else f"{chr(a)}-{chr(b)}" for a, b in ranges)
+
+
+# Any name that can sit in a URL path segment and shows as what it is: no '/', no control, format
+# (U+202E, U+200B, ...) or line/paragraph separator characters.
+SECTION_PATTERN = f"^[^/{_refused_ranges()}]{{1,128}}$"
 MAX_TAGS = 32
+TagKey = Annotated[str, Field(min_length=1, max_length=64)]
+TagValue = Annotated[str, Field(max_length=256)]
+# RFC 3339 date-time (what OpenAPI's format "date-time" means); datetime.fromisoformat takes the rest.
+RFC3339 = re.compile(r"^\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}:\d{2}(\.\d+)?([Zz]|[+-]\d{2}:\d{2})$")
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+DescriptorValue = Annotated[float, Field(ge=-FLOAT32_MAX, le=FLOAT32_MAX)]
 
 
 def _finite(value: float) -> float:
@@ -32,29 +62,23 @@ class EnrollMeta(BaseModel):
     z: float = 0.0
     yaw: float = 0.0
     rig_id: str | None = Field(None, pattern=ID_PATTERN, examples=["synthtown"])
-    timestamp: str | None = Field(None, max_length=64, examples=["2026-12-14T08:30:00Z"])
-    tags: dict[str, str] = Field(default_factory=dict, examples=[{"run": "database"}])
+    timestamp: str | None = Field(
+        None, max_length=64, json_schema_extra={"format": "date-time"}, examples=["2026-12-14T08:30:00Z"]
+    )
+    tags: dict[TagKey, TagValue] = Field(
+        default_factory=dict, max_length=MAX_TAGS, examples=[{"run": "database"}]
+    )
 
     _finite_numbers = field_validator("x", "y", "z", "yaw")(_finite)
 
     @field_validator("timestamp")
     @classmethod
     def _iso8601(cls, value: str | None) -> str | None:
-        if value is not None:
+        if value is not None and not RFC3339.match(value):
             try:
                 datetime.fromisoformat(value)
             except ValueError as err:
                 raise ValueError("must be an ISO 8601 date-time, e.g. 2026-12-14T08:30:00Z") from err
-        return value
-
-    @field_validator("tags")
-    @classmethod
-    def _small_tags(cls, value: dict[str, str]) -> dict[str, str]:
-        if len(value) > MAX_TAGS:
-            raise ValueError(f"at most {MAX_TAGS} tags")
-        for key, item in value.items():
-            if not 1 <= len(key) <= 64 or len(item) > 256:
-                raise ValueError("tag keys must be 1..64 characters and values at most 256")
         return value
 
 
@@ -140,9 +164,12 @@ class BatchQueryResponse(BaseModel):
 
 
 class DescriptorQuery(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """``descriptor`` has exactly the model's ``descriptor_dim`` values (the OpenAPI document of a
+    loaded server says how many)."""
 
-    descriptor: list[float] = Field(min_length=1, max_length=65536, examples=[[0.01, -0.2, 0.05]])
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    descriptor: list[DescriptorValue] = Field(min_length=1, max_length=65536, examples=[[0.01, -0.2, 0.05]])
     k: int = Field(5, ge=1, le=100)
     section: str | None = Field(None, pattern=SECTION_PATTERN)
 
@@ -163,7 +190,7 @@ class DescriptorResponse(BaseModel):
 
 
 class IntrinsicsIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     fx: float = Field(gt=0, examples=[159.5])
     fy: float = Field(gt=0, examples=[159.5])
@@ -178,14 +205,21 @@ class IntrinsicsIn(BaseModel):
 class RigIn(BaseModel):
     """A camera + LiDAR rig: intrinsics and the 4×4 LiDAR → camera transform (row-major)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     intrinsics: IntrinsicsIn
-    T_cam_lidar: list[list[float]] = Field(
+    T_cam_lidar: list[Annotated[list[float], Field(min_length=4, max_length=4)]] = Field(
         min_length=4,
         max_length=4,
         examples=[[[0, -1, 0, 0], [0, 0, -1, -0.2], [1, 0, 0, -0.3], [0, 0, 0, 1]]],
     )
+
+    @field_validator("T_cam_lidar")
+    @classmethod
+    def _finite_matrix(cls, value: list[list[float]]) -> list[list[float]]:
+        if not all(math.isfinite(v) for row in value for v in row):
+            raise ValueError("T_cam_lidar values must be finite numbers")
+        return value
 
 
 class RigOut(RigIn):

@@ -227,3 +227,45 @@ def test_snapshot_whose_vectors_disagree_with_sqlite_is_rebuilt(tmp_path, record
     assert "differs from SQLite" in caplog.text
     with reopened:
         assert search_all(reopened, queries, k=3) == before
+
+
+def test_a_failed_periodic_snapshot_leaves_no_temp_file_and_backs_off(tmp_path, records, monkeypatch):
+    """Issue 18: a failed write used to leave its temp file and be retried on every enrollment."""
+    store = PlaceStore(tmp_path, DIM, SHA, snapshot_every=2)
+    attempts = []
+
+    def failing_write(self, payload_bytes):
+        attempts.append(1)
+        self.write(b"partial")
+        raise OSError(28, "No space left on device")
+
+    real_open = open
+
+    class FailingFile:
+        def __init__(self, handle):
+            self.handle = handle
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.handle.close()
+
+        def write(self, data):
+            return failing_write(self.handle, data)
+
+        def __getattr__(self, name):
+            return getattr(self.handle, name)
+
+    def fake_open(path, mode="r", *args, **kwargs):
+        handle = real_open(path, mode, *args, **kwargs)
+        return FailingFile(handle) if ".tmp-" in str(path) and "w" in mode else handle
+
+    monkeypatch.setattr("builtins.open", fake_open)
+    for start in range(0, 12, 2):
+        store.add(records(2, start=start))  # each add passes snapshot_every
+    monkeypatch.undo()
+    assert list(tmp_path.glob(f"{SNAPSHOT_FILENAME}.tmp-*")) == []
+    assert len(attempts) == 1  # retried after a backoff, not on each of the next 5 enrollments
+    assert store.count() == 12
+    store.close()

@@ -6,8 +6,12 @@ import io
 import json
 import pickle
 import struct
+import subprocess
+import threading
+import time
 from urllib.parse import quote
 
+import cv2
 import httpx
 import numpy as np
 import pytest
@@ -150,3 +154,64 @@ def test_tokens_never_reach_the_logs(server, client):
     log = server.log_path.read_text()
     assert '"event": "request"' in log  # debug access log lines were written
     assert SOAK_TOKEN not in log and WRONG_TOKEN not in log
+
+
+def _black_png(side: int) -> bytes:
+    ok, png = cv2.imencode(".png", np.zeros((side, side, 3), np.uint8))
+    assert ok
+    return png.tobytes()
+
+
+def test_a_pixel_bomb_batch_costs_little_memory_and_gives_it_back(server, client):
+    """Issue 18: 16 black 4096² PNGs (49 kB each) took +2.3 GB and kept 3 GB. Now a batch over the
+    per-request pixel budget is refused before decoding, and one within it is decoded frame by frame,
+    resized to the model input at once, and its memory returned (malloc_trim)."""
+    bomb = _black_png(4096)
+    files = []
+    for _ in range(16):
+        files += [("image", ("i.png", bomb, "image/png")), ("points", ("p.bin", GOOD_POINTS))]
+    refused = client.post("/v1/query/batch", files=files)
+    assert refused.status_code == 422, refused.text[:300]
+
+    peak = [server.rss_bytes()]
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.is_set():
+            peak.append(server.rss_bytes())
+            time.sleep(0.05)
+
+    before = server.rss_bytes() / 2**20
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    try:
+        answered = client.post("/v1/query/batch", files=files[:16])  # 8 frames: 134 M px, the budget
+    finally:
+        stop.set()
+        sampler.join()
+    assert answered.status_code == 200, answered.text[:300]
+    time.sleep(1.0)
+    after = server.rss_bytes() / 2**20
+    print(f"\nPIXEL-BOMB rss before {before:.0f} MiB, peak {max(peak) / 2**20:.0f}, after {after:.0f}")
+    assert max(peak) / 2**20 - before < 600
+    assert after - before < 200
+
+
+@pytest.mark.parametrize("kind", ["missing", "garbage"])
+def test_a_server_with_an_unloadable_checkpoint_exits_with_one_line(tmp_path, kind):
+    """Issue 18: such a server used to keep running and answer 503 forever."""
+    checkpoint = tmp_path / "model.pt"
+    if kind == "garbage":
+        checkpoint.write_bytes(b"not a checkpoint" * 100)
+    started = time.monotonic()
+    process = ServerProcess(tmp_path / "var", checkpoint, tmp_path / "serve.log").start()
+    try:
+        code = process.proc.wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        pytest.fail("the server kept running with an unloadable checkpoint")
+    elapsed = time.monotonic() - started
+    lines = [line for line in process.log_path.read_text().splitlines() if str(checkpoint) in line]
+    print(f"\nFAIL-FAST {kind}: exit {code} after {elapsed:.1f} s: {lines[-1] if lines else None}")
+    assert code != 0
+    assert len(lines) == 1 and lines[0].startswith("prfusion serve: cannot load")
