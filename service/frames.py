@@ -34,13 +34,12 @@ def parse_meta(text: str | None, model: type[M], what: str = "meta", max_bytes: 
     Parsed by pydantic's JSON parser in strict mode, which bounds nesting depth and number size, so
     every malformed meta (100000 brackets, a 5000-digit integer, ``"5"`` for a number) is a 422, never
     a RecursionError. Absent, empty or JSON ``null``: no meta (the defaults)."""
-    if text is None or not text.strip() or text.strip() == "null":
-        return model.model_validate({})
-    if len(text) > max_bytes:
+    if text is not None and len(text) > max_bytes:
         raise Problem(422, "invalid-meta", f"{what}: {len(text)} characters; at most {max_bytes}")
+    absent = text is None or not text.strip() or text.strip() == "null"
     try:
-        return model.model_validate_json(text, strict=True)
-    except ValidationError as err:
+        return model.model_validate({}) if absent else model.model_validate_json(text, strict=True)
+    except ValidationError as err:  # also a required meta left out (enrollment)
         issues = "; ".join(
             f"{'.'.join(str(p) for p in e['loc']) or what}: {e['msg']}" for e in err.errors(include_url=False)
         )

@@ -6,7 +6,8 @@ route reads (415), the declared ``Content-Length`` against the route's cap (413:
 for JSON bodies, ``max_body_bytes`` for uploads). Then, while the body streams in, the bytes are
 counted (413 once over the cap, for chunked uploads or a client that lies) and the whole body must
 arrive within ``body_timeout_s`` (408: a slow client cannot hold a connection and its buffers).
-Every refusal is problem+json with ``Connection: close``.
+Every refusal is problem+json with ``Connection: close``; a refused body of at most 64 KiB is
+discarded unread (unparsed) first, so the client gets the answer rather than a reset connection.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from service.auth import ROLE_RANK, KeyRing, authorize
 from service.problems import Problem, api_routes, problem_response
 
 FORM_TYPES = ("multipart/form-data",)
+DRAIN_BYTES = 64 * 1024  # a refused body up to this size is read and discarded before the answer
 
 
 class BodyTooLarge(Exception):
@@ -132,6 +134,8 @@ class RequestGuardMiddleware:
         try:
             cap = self._check_headers(scope, self._rule(scope))
         except Problem as problem:
+            if (_content_length(scope) or 0) <= DRAIN_BYTES:
+                await self._drain(receive)
             await _answer(scope, receive, send, problem)
             return
 
@@ -178,6 +182,23 @@ class RequestGuardMiddleware:
                 raise
         if refusal is not None and not response_started:
             await _answer(scope, receive, send, refusal)
+
+    async def _drain(self, receive: Receive) -> None:
+        """Discard a small refused body, so the client reads the answer instead of a reset connection
+        (closing a socket with unread bytes sends RST). Larger bodies are not read at all."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + min(self.body_timeout_s, 5.0)
+        drained = 0
+        while drained <= DRAIN_BYTES:
+            try:
+                message = await asyncio.wait_for(receive(), timeout=max(0.0, deadline - loop.time()))
+            except TimeoutError:
+                return
+            if message["type"] != "http.request":
+                return
+            drained += len(message.get("body", b""))
+            if not message.get("more_body", False):
+                return
 
 
 def _too_large(cap: int) -> Problem:

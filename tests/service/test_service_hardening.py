@@ -187,6 +187,9 @@ def test_every_meta_parse_error_is_a_422(text):
 
 def test_meta_json_null_is_no_meta():
     assert parse_meta("null", QueryMeta) == QueryMeta()
+    with pytest.raises(Problem) as refused:  # found by `prfusion fuzz`: a 500 in an earlier version
+        parse_meta("null", EnrollMeta)  # of this fix; an enrollment's meta is required
+    assert refused.value.status == 422
 
 
 @pytest.mark.parametrize("char", ["\u202e", "\u200b", "\ufeff", "\x85", "\x9b", "\u2028", "\u2029"])
