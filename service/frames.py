@@ -17,7 +17,7 @@ from pydantic import BaseModel, ValidationError
 
 from model.geometry import Calibration, project_points
 from service.decode import DecodedFrame, Limits, check_pixel_budget, decode_frame
-from service.problems import Problem
+from service.problems import Problem, error_message
 from synth.rig import SYNTHTOWN_CALIBRATION
 
 M = TypeVar("M", bound=BaseModel)
@@ -41,7 +41,8 @@ def parse_meta(text: str | None, model: type[M], what: str = "meta", max_bytes: 
         return model.model_validate({}) if absent else model.model_validate_json(text, strict=True)
     except ValidationError as err:  # also a required meta left out (enrollment)
         issues = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc']) or what}: {e['msg']}" for e in err.errors(include_url=False)
+            (f"{'.'.join(str(p) for p in e['loc'])}: " if e["loc"] else "") + error_message(e)
+            for e in err.errors(include_url=False)
         )
         raise Problem(422, "invalid-meta", f"{what}: {issues}") from err
 

@@ -112,13 +112,27 @@ _FORM_HINTS = {
 }
 
 
+PATTERN_HINT = (
+    "has characters that are not allowed (ids: A-Z, a-z, 0-9, '.', '_', '-'; sections: no '/' and no "
+    "control, format or separator characters), or is empty or over 128 characters"
+)
+
+
+def error_message(err: dict[str, Any]) -> str:
+    """A validation error's message, with the pattern spelled out in words (the section pattern lists
+    invisible characters)."""
+    if err.get("type") == "string_pattern_mismatch":
+        return PATTERN_HINT
+    return str(err.get("msg", "invalid"))
+
+
 def _describe_validation(errors: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
     """A one-line detail plus a JSON-safe list (no echoed input: it may be a file or a secret)."""
     parts, cleaned = [], []
     for err in errors:
         loc = [str(p) for p in err.get("loc", ()) if p not in ("body", "query", "path", "header")]
         where = ".".join(loc) or "request"
-        msg = str(err.get("msg", "invalid"))
+        msg = error_message(err)
         hint = _FORM_HINTS.get(
             (loc[-1] if loc else "", "file" if "UploadFile" in msg else str(err.get("type")))
         )
