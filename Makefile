@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install serve test lint format soak clean
+.PHONY: install serve test lint format soak fuzz clean
 
 install: $(STAMP)
 
@@ -37,3 +37,6 @@ clean:
 
 soak: install
 	$(BIN)/prfusion soak --minutes $(or $(MINUTES),10)
+
+fuzz: install
+	$(BIN)/prfusion fuzz --inputs $(or $(INPUTS),100000)

@@ -74,7 +74,7 @@ def complete(schema: dict, app: FastAPI, state: ServiceState, ready: bool) -> di
                 for status in (401, 403):
                     responses.setdefault(str(status), _problem(status))
             if rule.body is not None:
-                for status in (408, 413, 415, 422):
+                for status in (400, 408, 413, 415, 422):  # 400: a multipart body that does not parse
                     responses.setdefault(str(status), _problem(status))
             name = rule.route.name
             if rule.body == "form":
@@ -105,8 +105,8 @@ def _describe_form(operation: dict, models: dict, meta_model: str | None, max_ba
             if array is not None:
                 array["minItems"], array["maxItems"] = 1, max_batch
         body["description"] = (
-            f"1 to {max_batch} frames: as many image and points parts (and meta parts, when sent) "
-            "as frames, in order"
+            f"1 to {max_batch} frames: as many image and points parts (and meta objects, when sent) "
+            "as frames, in order; the metas as one part each or as one part holding their JSON array"
         )
     if meta_model is None or "meta" not in properties:
         return

@@ -7,11 +7,13 @@ validates a frame the same way.
 from __future__ import annotations
 
 import asyncio
+import json
 from concurrent.futures import Executor
 from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
+import pydantic_core
 from fastapi import UploadFile
 from pydantic import BaseModel, ValidationError
 
@@ -45,6 +47,22 @@ def parse_meta(text: str | None, model: type[M], what: str = "meta", max_bytes: 
             for e in err.errors(include_url=False)
         )
         raise Problem(422, "invalid-meta", f"{what}: {issues}") from err
+
+
+def meta_parts(texts: list[str] | None, max_frames: int = 64) -> list[str] | None:
+    """The meta texts of a batch: one part per frame, or one part holding a JSON array of them (how
+    OpenAPI serialises an array property whose encoding is application/json, as /openapi.json says)."""
+    if texts is None or len(texts) != 1 or not texts[0].lstrip().startswith("["):
+        return texts
+    if len(texts[0]) > max_frames * MAX_META_BYTES:
+        return texts  # parse_meta refuses it by size
+    try:
+        items = pydantic_core.from_json(texts[0])
+    except ValueError:
+        return texts  # parse_meta says what is wrong with it
+    if not isinstance(items, list) or not items or not all(isinstance(item, dict) for item in items):
+        return texts
+    return [json.dumps(item) for item in items]
 
 
 async def read_frame(

@@ -154,11 +154,16 @@ def api_routes(routes: Iterable[BaseRoute]) -> Iterator[BaseRoute]:
 
 
 def allowed_methods(request: Request) -> list[str]:
-    """Every method some route serves on this path (Starlette names only the first route's)."""
+    """Every method served on this path's route template: the template of the first route the path
+    matches, as the router picks it (``/v1/places/batch`` is POST only, though ``/v1/places/{place_id}``
+    would match it too); Starlette names only the first route's methods."""
+    routes = list(api_routes(request.app.router.routes))
+    template = next(
+        (getattr(r, "path", None) for r in routes if r.matches(request.scope)[0] != Match.NONE), None
+    )
     methods: set[str] = set()
-    for route in api_routes(request.app.router.routes):
-        match, _ = route.matches(request.scope)
-        if match != Match.NONE:
+    for route in routes:
+        if template is not None and getattr(route, "path", None) == template:
             methods |= set(getattr(route, "methods", None) or ())
     return sorted(methods)
 

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, File, Form, Path, Query, Response, Uploa
 
 from index.types import PlaceRecord
 from service.enrollment import EnrollInput, EnrollResult, enroll
-from service.frames import parse_meta, read_frame, read_frames
+from service.frames import meta_parts, parse_meta, read_frame, read_frames
 from service.problems import Problem, problem_responses
 from service.routes.deps import not_found, ready_service, require_operator, require_reader
 from service.routes.schemas import (
@@ -99,6 +99,7 @@ async def enroll_batch(
     replace: bool = Replace,
     state: ServiceState = Depends(ready_service),
 ) -> EnrollBatchResponse:
+    meta = meta_parts(meta, state.settings.max_batch)  # one part per frame, or one JSON array
     check_batch_counts(state, len(image), len(points), len(meta))
     metas = [parse_meta(text, EnrollMeta, what=f"frame {i}: meta") for i, text in enumerate(meta)]
     frames = await read_frames(image, points, state.limits, state.cpu_pool)

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, File, Form, UploadFile
 
 from index.types import Hit
 from service.decode import DecodedFrame
-from service.frames import RigChoice, choose_rig, parse_meta, read_frame, read_frames
+from service.frames import RigChoice, choose_rig, meta_parts, parse_meta, read_frame, read_frames
 from service.jsonbody import OffLoopJSONRoute
 from service.problems import Problem, problem_responses
 from service.routes.deps import ready_service, require_reader
@@ -153,6 +153,7 @@ async def query_batch(
     state: ServiceState = Depends(ready_service),
 ) -> BatchQueryResponse:
     started = time.perf_counter()
+    meta = meta_parts(meta, state.settings.max_batch)  # one part per frame, or one JSON array
     check_batch_counts(state, len(image), len(points), None if meta is None else len(meta))
     texts = meta if meta is not None else [None] * len(image)
     metas = [parse_meta(text, QueryMeta, what=f"frame {i}: meta") for i, text in enumerate(texts)]

@@ -9,7 +9,7 @@ from datetime import datetime
 from typing import Annotated
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 ID_PATTERN = r"^[A-Za-z0-9._-]{1,128}$"
 REFUSED_CATEGORIES = ("Cc", "Cf", "Zl", "Zp")  # controls, format (bidi overrides, zero-width), separators
@@ -40,6 +40,16 @@ TagValue = Annotated[str, Field(max_length=256)]
 RFC3339 = re.compile(r"^\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}:\d{2}(\.\d+)?([Zz]|[+-]\d{2}:\d{2})$")
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 DescriptorValue = Annotated[float, Field(ge=-FLOAT32_MAX, le=FLOAT32_MAX)]
+
+
+def _json_integer(value: object) -> object:
+    """JSON Schema's integer: 5 and 5.0, not true, "5" or 5.5 (strict mode alone refuses 5.0)."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
+JsonInt = Annotated[int, BeforeValidator(_json_integer)]
 
 
 def _finite(value: float) -> float:
@@ -87,7 +97,7 @@ class QueryMeta(BaseModel):
 
     model_config = ConfigDict(extra="ignore")
 
-    k: int = Field(5, ge=1, le=100)
+    k: JsonInt = Field(5, ge=1, le=100)
     section: str | None = Field(None, pattern=SECTION_PATTERN)
     rig_id: str | None = Field(None, pattern=ID_PATTERN)
 
@@ -170,7 +180,7 @@ class DescriptorQuery(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
     descriptor: list[DescriptorValue] = Field(min_length=1, max_length=65536, examples=[[0.01, -0.2, 0.05]])
-    k: int = Field(5, ge=1, le=100)
+    k: JsonInt = Field(5, ge=1, le=100)
     section: str | None = Field(None, pattern=SECTION_PATTERN)
 
     @field_validator("descriptor")
@@ -196,8 +206,8 @@ class IntrinsicsIn(BaseModel):
     fy: float = Field(gt=0, examples=[159.5])
     cx: float = Field(examples=[159.5])
     cy: float = Field(examples=[119.5])
-    width: int = Field(ge=1, le=65536, examples=[320])
-    height: int = Field(ge=1, le=65536, examples=[240])
+    width: JsonInt = Field(ge=1, le=65536, examples=[320])
+    height: JsonInt = Field(ge=1, le=65536, examples=[240])
 
     _finite_numbers = field_validator("fx", "fy", "cx", "cy")(_finite)
 

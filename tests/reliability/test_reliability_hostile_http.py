@@ -29,7 +29,7 @@ def server(tmp_path_factory, tiny_checkpoint):
     tmp = tmp_path_factory.mktemp("hostile")
     env = {"PRFUSION_LOG_LEVEL": "debug"}  # the most verbose logs, to check no token reaches them
     process = ServerProcess(tmp / "var", tiny_checkpoint, tmp / "serve.log", env).start()
-    process.wait_ready()
+    process.wait_ready(timeout=300)  # start-up takes minutes on a loaded 2-core machine
     process.baseline_mb = process.rss_bytes() / 2**20
     yield process
     process.stop()

@@ -25,7 +25,17 @@ IMAGE, POINTS = soak_frame(7)
 
 def _positive(case: Any) -> bool:
     meta = getattr(case, "meta", None)
-    return meta is not None and meta.generation.mode.is_positive
+    if meta is None or not meta.generation.mode.is_positive:
+        return False
+    return not any(component.mode.is_negative for component in meta.components.values())
+
+
+def _keep_mode(case: Any) -> None:
+    """Take the supplied data as the case's own: schemathesis re-validates a body a hook changed and,
+    as binary parts cannot be validated, would relabel the positive case negative."""
+    record = getattr(case, "_record_starting_state", None)
+    if record is not None:
+        record()
 
 
 def _fix_meta(value: Any) -> Any:
@@ -43,9 +53,12 @@ def _fix_meta(value: Any) -> Any:
 
 @schemathesis.hook
 def before_call(ctx: Any, case: Any, **kwargs: Any) -> None:
-    if not _positive(case) or not isinstance(case.body, dict):
-        return
-    body = case.body
+    if _positive(case) and isinstance(case.body, dict):
+        _supply(case.body)
+        _keep_mode(case)
+
+
+def _supply(body: dict) -> None:
     if "T_cam_lidar" in body:
         body["T_cam_lidar"] = RIGID
         return
