@@ -39,6 +39,21 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     return Settings(**{name: value for name, value in flags.items() if value is not None})
 
 
+def checkpoint_problem(path: Path | None) -> str | None:
+    """Why the checkpoint cannot load, when that shows without torch: missing, unreadable, or neither a
+    PyTorch zip archive nor a legacy pickle. None: it may load (the loader then has the last word)."""
+    if path is None:
+        return None
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(4)
+    except OSError as err:
+        return f"cannot load the checkpoint {path}: {err.strerror or err}"
+    if head != b"PK\x03\x04" and not head.startswith(b"\x80"):
+        return f"cannot load the checkpoint {path}: not a PyTorch checkpoint (no zip or pickle header)"
+    return None
+
+
 def main(args: argparse.Namespace) -> int:
     try:
         settings = settings_from_args(args)
@@ -77,6 +92,11 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+
+    problem = checkpoint_problem(settings.checkpoint) if settings.exit_on_load_failure else None
+    if problem is not None:  # found before the imports (tens of seconds on a loaded machine)
+        print(f"prfusion serve: {problem}; exiting", file=sys.stderr)
+        return 3
 
     from service.decode import set_opencv_pixel_limit  # before anything imports cv2
     from service.memory import limit_arenas
