@@ -267,7 +267,9 @@ def test_failed_load_is_a_permanent_503_and_the_client_stops_waiting(tmp_path):
     ready = asyncio.run(fetch())
     problem = ready.json()
     assert ready.status_code == 503 and problem["type"].endswith("load-failed")
-    assert "weights do not match" in problem["detail"] and "Retry-After" not in ready.headers
+    assert "Retry-After" not in ready.headers
+    assert "weights do not match" not in problem["detail"]  # issue 18: the reason is for the log and admins
+    assert "weights do not match" in app.state.service.load_error
     calls = []
 
     def answer(request):
@@ -277,7 +279,7 @@ def test_failed_load_is_a_permanent_503_and_the_client_stops_waiting(tmp_path):
     client = PRFusionClient("http://service", "t", transport=httpx.MockTransport(answer))
     with (
         client,
-        pytest.raises(RuntimeError, match="cannot start: loading the model or index failed: ValueError"),
+        pytest.raises(RuntimeError, match="cannot start: the model or the place store could not be loaded"),
     ):
         client.wait_ready(timeout=30)
     assert calls == ["/readyz"]  # gave up at the first answer instead of polling for 30 s
