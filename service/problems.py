@@ -112,6 +112,7 @@ _FORM_HINTS = {
 }
 
 
+FLOAT32_MAX = 3.4028234663852886e38  # service/routes/schemas.py bounds descriptor values by it
 PATTERN_HINT = (
     "has characters that are not allowed (ids: A-Z, a-z, 0-9, '.', '_', '-'; sections: no '/' and no "
     "control, format or separator characters), or is empty or over 128 characters"
@@ -123,12 +124,16 @@ def error_message(err: dict[str, Any]) -> str:
     invisible characters)."""
     if err.get("type") == "string_pattern_mismatch":
         return PATTERN_HINT
+    limit = (err.get("ctx") or {}).get("le", (err.get("ctx") or {}).get("ge"))
+    if err.get("type") in ("less_than_equal", "greater_than_equal") and abs(limit or 0) == FLOAT32_MAX:
+        return "values must fit in float32 (|v| <= 3.4e38)"
     return str(err.get("msg", "invalid"))
 
 
 def _describe_validation(errors: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
     """A one-line detail plus a JSON-safe list (no echoed input: it may be a file or a secret)."""
-    parts, cleaned = [], []
+    parts: list[str] = []
+    cleaned = []
     for err in errors:
         loc = [str(p) for p in err.get("loc", ()) if p not in ("body", "query", "path", "header")]
         where = ".".join(loc) or "request"
@@ -136,7 +141,13 @@ def _describe_validation(errors: list[dict[str, Any]]) -> tuple[str, list[dict[s
         hint = _FORM_HINTS.get(
             (loc[-1] if loc else "", "file" if "UploadFile" in msg else str(err.get("type")))
         )
-        parts.append(f"{where}: {msg}" + (f" ({hint})" if hint else ""))
+        part = f"{where}: {msg}" + (f" ({hint})" if hint else "")
+        if loc and loc[-1].isdigit() and parts and parts[-1].endswith(f": {msg}"):
+            # the same error on item after item of a list (a 4096-value descriptor): said once
+            if not parts[-1].endswith(f"(and more items): {msg}"):
+                parts[-1] = parts[-1].replace(f": {msg}", f" (and more items): {msg}")
+        else:
+            parts.append(part)
         cleaned.append(
             {"loc": [str(p) for p in err.get("loc", ())], "msg": msg, "type": str(err.get("type"))}
         )
