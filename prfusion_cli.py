@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": ("evaluation.bench", "benchmarks: model | index | http; report rewrites docs/BENCHMARKS.md"),
     "export": ("tools.export", "export a checkpoint for vehicles: onnx -> model.onnx + preprocess.json"),
     "soak": ("tools.soak", "long load + crash run against a real server; prints figures, writes JSON"),
+    "fuzz": ("tools.fuzz", "generated inputs over every route and upload format against a real server"),
 }
 # subcommand -> (module, function taking argv, help): the `python -m` tools.
 ARGV_SUBCOMMANDS: dict[str, tuple[str, str, str]] = {

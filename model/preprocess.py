@@ -248,13 +248,16 @@ def project_tokens(token_xyz: np.ndarray, calib: Calibration | None, cfg: Prepro
     return cells
 
 
-def fit_rig(calib: Calibration, image: np.ndarray, points: np.ndarray) -> tuple[Calibration | None, str]:
-    """The rig adapted to the frame's image size, or None (with the reason) when it cannot be used.
+def fit_rig(
+    calib: Calibration, image_size: tuple[int, int], points: np.ndarray
+) -> tuple[Calibration | None, str]:
+    """The rig adapted to the frame's image size (width, height, as recorded: before any resize), or
+    None (with the reason) when it cannot be used.
 
     Shared by the service (service/frames.py) and the on-board extractor, so both hand the network the
     same rig for the same frame.
     """
-    height, width = image.shape[:2]
+    width, height = image_size
     k = calib.intrinsics
     if (width, height) != (k.width, k.height):
         sx, sy = width / k.width, height / k.height

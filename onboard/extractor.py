@@ -48,7 +48,8 @@ class Extractor:
         as the service chooses it for rig_id "default" (model.preprocess.fit_rig)."""
         if self.rig is None or not self.spec["uses_calibration"]:
             return None
-        return fit_rig(self.rig, np.asarray(image_rgb), np.asarray(points_xyzi))[0]
+        image = np.asarray(image_rgb)
+        return fit_rig(self.rig, (int(image.shape[1]), int(image.shape[0])), np.asarray(points_xyzi))[0]
 
     def prepare(self, image_rgb: np.ndarray, points_xyzi: np.ndarray) -> PreparedFrame:
         """The server's preprocessing of one frame (model/preprocess.py), unused modalities blanked."""

@@ -42,6 +42,21 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     return Settings(**{name: value for name, value in flags.items() if value is not None})
 
 
+def checkpoint_problem(path: Path | None) -> str | None:
+    """Why the checkpoint cannot load, when that shows without torch: missing, unreadable, or neither a
+    PyTorch zip archive nor a legacy pickle. None: it may load (the loader then has the last word)."""
+    if path is None:
+        return None
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(4)
+    except OSError as err:
+        return f"cannot load the checkpoint {path}: {err.strerror or err}"
+    if head != b"PK\x03\x04" and not head.startswith(b"\x80"):
+        return f"cannot load the checkpoint {path}: not a PyTorch checkpoint (no zip or pickle header)"
+    return None
+
+
 def main(args: argparse.Namespace) -> int:
     try:
         settings = settings_from_args(args)
@@ -76,6 +91,17 @@ def serve(settings: Settings, on_ready: Callable[[Any], Any] | None = None) -> i
         )
         return 2
 
+    problem = checkpoint_problem(settings.checkpoint) if settings.exit_on_load_failure else None
+    if problem is not None:  # found before the imports (tens of seconds on a loaded machine)
+        print(f"prfusion serve: {problem}; exiting", file=sys.stderr)
+        return 3
+
+    from service.decode import set_opencv_pixel_limit  # before anything imports cv2
+    from service.memory import limit_arenas
+
+    set_opencv_pixel_limit(settings.max_image_side)
+    limit_arenas(2)  # before the thread pools start: memory freed by a large request goes back
+
     import uvicorn
 
     from index.threads import available_cores, configure_threads
@@ -87,12 +113,27 @@ def serve(settings: Settings, on_ready: Callable[[Any], Any] | None = None) -> i
     if not keys:
         log.warning("no API keys configured: every request is served as admin (loopback only)")
     app = create_app(settings, on_ready=on_ready)
-    uvicorn.run(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_config=None,
-        access_log=False,
-        timeout_graceful_shutdown=10,
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_config=None,
+            access_log=False,
+            timeout_graceful_shutdown=10,
+            limit_concurrency=settings.max_connections,  # 503 beyond: a flood cannot exhaust memory
+            timeout_keep_alive=settings.keep_alive_s,
+            h11_max_incomplete_event_size=64 * 1024,  # request line + headers
+        )
     )
-    return 0
+    fatal: list[str] = []
+
+    def stop_on_fatal(reason: str) -> None:
+        """Loading failed (service/state.py): say why in one line and end the process."""
+        fatal.append(reason)
+        print(f"prfusion serve: {reason}; exiting", file=sys.stderr, flush=True)
+        server.should_exit = True
+
+    app.state.service.on_fatal = stop_on_fatal
+    server.run()
+    return 3 if fatal else 0

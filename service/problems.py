@@ -8,6 +8,7 @@ so a client only ever has to parse one error shape.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable, Iterator
 from http import HTTPStatus
 from typing import Any
 
@@ -16,6 +17,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import BaseRoute, Match
 
 from index.types import ConflictError, DescriptorMismatchError, StorageUnavailableError, StoreError
 
@@ -96,6 +98,7 @@ _HTTP_SLUGS = {
     405: "method-not-allowed",
     409: "conflict",
     413: "payload-too-large",
+    408: "request-timeout",
     415: "unsupported-media-type",
     503: "unavailable",
 }
@@ -109,21 +112,71 @@ _FORM_HINTS = {
 }
 
 
+FLOAT32_MAX = 3.4028234663852886e38  # service/routes/schemas.py bounds descriptor values by it
+PATTERN_HINT = (
+    "has characters that are not allowed (ids: A-Z, a-z, 0-9, '.', '_', '-'; sections: no '/' and no "
+    "control, format or separator characters), or is empty or over 128 characters"
+)
+
+
+def error_message(err: dict[str, Any]) -> str:
+    """A validation error's message, with the pattern spelled out in words (the section pattern lists
+    invisible characters)."""
+    if err.get("type") == "string_pattern_mismatch":
+        return PATTERN_HINT
+    limit = (err.get("ctx") or {}).get("le", (err.get("ctx") or {}).get("ge"))
+    if err.get("type") in ("less_than_equal", "greater_than_equal") and abs(limit or 0) == FLOAT32_MAX:
+        return "values must fit in float32 (|v| <= 3.4e38)"
+    return str(err.get("msg", "invalid"))
+
+
 def _describe_validation(errors: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
     """A one-line detail plus a JSON-safe list (no echoed input: it may be a file or a secret)."""
-    parts, cleaned = [], []
+    parts: list[str] = []
+    cleaned = []
     for err in errors:
         loc = [str(p) for p in err.get("loc", ()) if p not in ("body", "query", "path", "header")]
         where = ".".join(loc) or "request"
-        msg = str(err.get("msg", "invalid"))
+        msg = error_message(err)
         hint = _FORM_HINTS.get(
             (loc[-1] if loc else "", "file" if "UploadFile" in msg else str(err.get("type")))
         )
-        parts.append(f"{where}: {msg}" + (f" ({hint})" if hint else ""))
+        part = f"{where}: {msg}" + (f" ({hint})" if hint else "")
+        if loc and loc[-1].isdigit() and parts and parts[-1].endswith(f": {msg}"):
+            # the same error on item after item of a list (a 4096-value descriptor): said once
+            if not parts[-1].endswith(f"(and more items): {msg}"):
+                parts[-1] = parts[-1].replace(f": {msg}", f" (and more items): {msg}")
+        else:
+            parts.append(part)
         cleaned.append(
             {"loc": [str(p) for p in err.get("loc", ())], "msg": msg, "type": str(err.get("type"))}
         )
     return "; ".join(parts) or "the request is invalid", cleaned
+
+
+def api_routes(routes: Iterable[BaseRoute]) -> Iterator[BaseRoute]:
+    """Every route of an app, with those of included routers (FastAPI keeps them nested)."""
+    for route in routes:
+        included = getattr(route, "original_router", None)
+        if included is not None:
+            yield from api_routes(included.routes)
+        else:
+            yield route
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method served on this path's route template: the template of the first route the path
+    matches, as the router picks it (``/v1/places/batch`` is POST only, though ``/v1/places/{place_id}``
+    would match it too); Starlette names only the first route's methods."""
+    routes = list(api_routes(request.app.router.routes))
+    template = next(
+        (getattr(r, "path", None) for r in routes if r.matches(request.scope)[0] != Match.NONE), None
+    )
+    methods: set[str] = set()
+    for route in routes:
+        if template is not None and getattr(route, "path", None) == template:
+            methods |= set(getattr(route, "methods", None) or ())
+    return sorted(methods)
 
 
 def install_problem_handlers(app: FastAPI) -> None:
@@ -153,16 +206,16 @@ def install_problem_handlers(app: FastAPI) -> None:
         detail = exc.detail if isinstance(exc.detail, str) else _title(status)
         if status == 404 and detail == "Not Found":
             detail = f"no route {request.url.path}; see /docs for the API"
-        elif status == 405 and detail == "Method Not Allowed":
-            detail = f"{request.method} is not allowed on {request.url.path}"
+        headers = dict(exc.headers or {})
+        if status == 405:
+            allowed = allowed_methods(request)
+            headers["Allow"] = ", ".join(allowed)
+            if detail == "Method Not Allowed":
+                detail = f"{request.method} is not allowed on {request.url.path}; allowed: {headers['Allow']}"
         elif status == 400 and "parsing the body" in detail:
             detail = "the request body could not be parsed; send multipart/form-data or JSON as documented"
         return problem_response(
-            status,
-            _HTTP_SLUGS.get(status, "error"),
-            detail,
-            request_id=_request_id(request),
-            headers=dict(exc.headers or {}),
+            status, _HTTP_SLUGS.get(status, "error"), detail, request_id=_request_id(request), headers=headers
         )
 
     @app.exception_handler(StoreError)

@@ -10,7 +10,8 @@ from fastapi import APIRouter, Depends, File, Form, UploadFile
 
 from index.types import Hit
 from service.decode import DecodedFrame
-from service.frames import RigChoice, choose_rig, parse_meta, read_frame, read_frames
+from service.frames import RigChoice, choose_rig, meta_parts, parse_meta, read_frame, read_frames
+from service.jsonbody import OffLoopJSONRoute
 from service.problems import Problem, problem_responses
 from service.routes.deps import ready_service, require_reader
 from service.routes.places import check_batch_counts
@@ -25,7 +26,7 @@ from service.routes.schemas import (
 )
 from service.state import ServiceState
 
-router = APIRouter(tags=["query"])
+router = APIRouter(tags=["query"], route_class=OffLoopJSONRoute)  # JSON bodies parsed off the loop
 ImageFile = File(description="PNG or JPEG camera image (leave it out for a LiDAR-only query)")
 PointsFile = File(
     description="LiDAR scan: .bin float32 N×4, .npy N×3/N×4, .pcd or .ply (left out: a camera-only query)"
@@ -168,6 +169,7 @@ async def query_batch(
     """Every frame of a batch is sent the same way: an image and points each, or images only, or points only
     (any other mix has unequal part counts: 422 batch-mismatch)."""
     started = time.perf_counter()
+    meta = meta_parts(meta, state.settings.max_batch)  # one part per frame, or one JSON array
     sensors = _sensors(state, image is not None, points is not None)
     n_image, n_points = len(image or []), len(points or [])
     frames_sent = n_image if image is not None else n_points

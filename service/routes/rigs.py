@@ -5,12 +5,13 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Path, Response
 
 from sensordata.geometry import Calibration
+from service.jsonbody import OffLoopJSONRoute
 from service.problems import Problem, problem_responses
 from service.routes.deps import not_found, ready_service, require_operator, require_reader
 from service.routes.schemas import ID_PATTERN, RigIn, RigOut
 from service.state import ServiceState
 
-router = APIRouter(tags=["rigs"])
+router = APIRouter(tags=["rigs"], route_class=OffLoopJSONRoute)  # JSON bodies parsed off the loop
 RigId = Path(pattern=ID_PATTERN, description="rig name; 'default' is the PRFUSION_RIG file unless replaced")
 
 
