@@ -21,13 +21,14 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from pydantic import ValidationError
-from service_testdata import TOKENS, LiveServer, auth, make_settings, synthetic_frame
 
 from service.app import create_app
 from service.decode import Limits, decode_frame, decode_image, decode_points, image_size_from_header
 from service.frames import parse_meta
 from service.problems import Problem
 from service.routes.schemas import EnrollMeta, QueryMeta, RigIn
+from tests.helpers.frames import encoded_frame
+from tests.helpers.service import TOKENS, LiveServer, auth, make_settings
 
 REPO = Path(__file__).resolve().parents[2]
 MiB = 1024 * 1024
@@ -158,7 +159,7 @@ def test_opencv_pixel_limit_is_set_from_the_service_limits():
 
 
 def test_images_are_resized_to_the_model_input_right_after_decoding():
-    png, points = synthetic_frame(0, size=(640, 480))
+    png, points = encoded_frame(0, size=(640, 480))
     frame = decode_frame(png, points, "p.bin", Limits(resize_to=(64, 48)))
     assert frame.image.shape == (48, 64, 3)
     assert frame.source_size == (640, 480)  # the rig is still fitted to the image as recorded
@@ -244,14 +245,14 @@ def test_a_slow_body_is_cut_at_the_deadline(hard):
 
 
 def test_meta_json_null_is_accepted_over_http(hard):
-    png, points = synthetic_frame(1)
+    png, points = encoded_frame(1)
     files = {"image": ("i.png", png, "image/png"), "points": ("p.bin", points), "meta": (None, b"null")}
     response = httpx.post(f"{hard.url}/v1/query", files=files, headers=auth("reader"), timeout=60)
     assert response.status_code == 200, response.text[:300]
 
 
 def test_points_out_of_range_are_refused_over_http(hard):
-    png, _ = synthetic_frame(2)
+    png, _ = encoded_frame(2)
     far = np.full((1000, 4), 1e30, np.float32).tobytes()
     files = {"image": ("i.png", png, "image/png"), "points": ("p.bin", far)}
     response = httpx.post(f"{hard.url}/v1/query", files=files, headers=auth("reader"), timeout=60)
@@ -261,7 +262,7 @@ def test_points_out_of_range_are_refused_over_http(hard):
 def test_a_batch_over_the_pixel_budget_is_refused_before_decoding(hard):
     files = []
     for seed in range(3):  # 3 x 1024 x 768 = 2.4 M px > the 2 M px budget of this server
-        png, points = synthetic_frame(seed, size=(1024, 768))
+        png, points = encoded_frame(seed, size=(1024, 768))
         files += [("image", ("i.png", png, "image/png")), ("points", ("p.bin", points))]
     response = httpx.post(f"{hard.url}/v1/query/batch", files=files, headers=auth("reader"), timeout=60)
     assert response.status_code == 422 and "too-many-pixels" in response.json()["type"], response.text[:300]
