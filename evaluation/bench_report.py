@@ -181,7 +181,9 @@ def render_model_runtime(bench_dir: Path, run: int) -> str:
     """eager torch against onnxruntime, side by side in one run (`prfusion bench model --runtime`)."""
     report = pick(model_runs(bench_dir, "model-runtime"), run, "model.jsonl (model-runtime)")
     cols = ("fps_b1", "fps_b8", "fps_b16", "network_fps_b1", "network_fps_b8", "network_fps_b16")
-    rows = [[r["variant"], r["runtime"], r["threads"], *(fmt(r[c], 2) for c in cols)] for r in report["results"]]
+    rows = [
+        [r["variant"], r["runtime"], r["threads"], *(fmt(r[c], 2) for c in cols)] for r in report["results"]
+    ]
     header = ["variant", "runtime", "threads", "frames/s b1", "frames/s b8", "frames/s b16"]
     header += ["network-only b1", "network-only b8", "network-only b16"]
     by_key = {(r["variant"], r["runtime"], r["threads"]): r for r in report["results"]}
