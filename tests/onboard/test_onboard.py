@@ -23,6 +23,9 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.append(str(ROOT / "tests" / "model"))
 from model_testdata import TINY, synthetic_frame  # noqa: E402
 
+# The module's fixture exports a (tiny) graph once: tens of seconds of torch.export tracing.
+pytestmark = pytest.mark.slow
+
 # Imports torch raises for, run before the extractor: proves it never needs torch.
 BLOCK_TORCH = """
 import sys
