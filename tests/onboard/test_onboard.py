@@ -24,6 +24,9 @@ from tests.helpers.model import TINY
 
 ROOT = Path(__file__).resolve().parents[2]
 
+# The module's fixture exports a (tiny) graph once: tens of seconds of torch.export tracing.
+pytestmark = pytest.mark.slow
+
 # Imports torch raises for, run before the extractor: proves it never needs torch.
 BLOCK_TORCH = """
 import sys
