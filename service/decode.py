@@ -273,7 +273,9 @@ def _decode_npy(data: bytes, limits: Limits) -> np.ndarray:
             np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
         )
         shape, _fortran, dtype = read_header(stream)  # header only: no data allocated yet
-    except (ValueError, OSError, SyntaxError, TypeError) as err:
+    except Exception as err:  # numpy raises ValueError, SyntaxError, tokenize.TokenError, ... (fuzzed)
+        if isinstance(err, MemoryError):
+            raise
         raise _bad("invalid-points", f"points: malformed .npy header ({err})") from err
     if len(shape) != 2 or shape[1] not in (3, 4):
         raise _bad("invalid-points", f"points: a .npy array must be N×3 or N×4, got shape {tuple(shape)}")

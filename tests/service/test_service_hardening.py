@@ -363,3 +363,14 @@ def test_json_body_parse_errors_are_422(hard):
         )
         assert response.status_code == 422, response.text[:300]
         assert json.loads(response.text)["status"] == 422
+
+
+def test_an_npy_header_numpy_cannot_tokenize_is_a_422():
+    """Found by the long `prfusion fuzz` run (15 of 100 000 inputs were 500s): numpy raises
+    tokenize.TokenError for a header dict cut inside a bracket."""
+    header = b"{'descr': '<f4', 'fortran_order': False, 'shape': (100, 4"
+    header += b" " * ((64 - (10 + len(header) + 1) % 64) % 64) + b"\n"
+    data = b"\x93NUMPY\x01\x00" + struct.pack("<H", len(header)) + header + b"\0" * 1600
+    with pytest.raises(Problem) as refused:
+        decode_points(data, "p.npy", Limits())
+    assert refused.value.status == 422
