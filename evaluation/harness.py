@@ -112,7 +112,7 @@ def payload_batches(
     size = 0
     for item in items:
         payload = make(item)
-        nbytes = len(payload.image) + len(payload.points) + 1024  # + multipart headers and meta
+        nbytes = len(payload.image or b"") + len(payload.points or b"") + 1024  # + multipart headers, meta
         if batch and (len(batch) >= max_count or size + nbytes > max_bytes):
             yield batch, payloads
             batch, payloads, size = [], [], 0
@@ -123,10 +123,16 @@ def payload_batches(
         yield batch, payloads
 
 
-def _payload(run: Run, index: int, perturb: ImagePerturbation | None = None) -> FramePayload:
+def _payload(
+    run: Run, index: int, perturb: ImagePerturbation | None = None, missing: frozenset[str] = frozenset()
+) -> FramePayload:
+    """One frame as upload parts; a sensor in ``missing`` ("camera", "lidar") is left out of the request,
+    which the API answers as a one-sensor query."""
     frame = run[index]
     image = frame.image if perturb is None else perturb(frame.image, run.name, index)
-    return frame_payload(image, frame.points)
+    return frame_payload(
+        None if "camera" in missing else image, None if "lidar" in missing else frame.points
+    )
 
 
 def register_rig(client: PRFusionClient, rig_id: str, calib: Calibration | None) -> str | None:
@@ -260,6 +266,7 @@ def query_pass(
     perturb: ImagePerturbation | None = None,
     progress: bool = True,
     max_batch_bytes: int = MAX_BATCH_BYTES,
+    missing: frozenset[str] = frozenset(),
 ) -> tuple[list[dict[str, Any]], float, int]:
     """Query every ``stride``-th frame of every query run; returns (records, seconds, frames sent).
 
@@ -275,7 +282,9 @@ def query_pass(
         ]
     started, sent = time.perf_counter(), 0
     bar = tqdm(total=len(todo), desc=f"query {pass_name}", unit="frame", disable=not progress)
-    batches = payload_batches(todo, lambda item: _payload(*item, perturb), batch_size, max_batch_bytes)
+    batches = payload_batches(
+        todo, lambda item: _payload(*item, perturb, missing), batch_size, max_batch_bytes
+    )
     for batch, frames in batches:
         answers = client.query_batch(frames, k=k, section=section, rig_id=rig_id)
         cache.put_many(
@@ -363,6 +372,7 @@ def run_evaluation(options: EvalOptions) -> dict[str, Any]:
             rig_id=rig_id,
             progress=options.progress,
             max_batch_bytes=options.max_batch_bytes,
+            missing=spec.missing_sensors,
         )
         database = database_records(dataset, section)
         report = summarize(database, queries, curve_n=min(CURVE_N, options.k))

@@ -225,6 +225,11 @@ class DegradeSpec:
     def touches_camera(self) -> bool:
         return any(KEYS[k].sensor == "camera" for k, _ in self.steps)
 
+    @property
+    def missing_sensors(self) -> frozenset[str]:
+        """The sensors the spec removes ("no-lidar", "no-camera"): a query sends them not at all."""
+        return frozenset(KEYS[k].sensor for k, _ in self.steps if k in ("no-lidar", "no-camera"))
+
     def __bool__(self) -> bool:
         return bool(self.steps)
 

@@ -195,3 +195,16 @@ def test_prfusion_degrade_rejects_an_unknown_key(town, tmp_path, capsys):
     assert prfusion(argv) == 2
     assert "unknown degradation key 'lidar-fog'" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize(("spec", "sent"), [("no-lidar", (True, False)), ("no-camera", (False, True))])
+def test_eval_sends_a_missing_sensor_as_a_one_sensor_query(town, spec, sent):
+    """`prfusion eval --degrade no-lidar` queries with the image part alone (and no-camera with the
+    points alone), which the API answers as a one-sensor query, instead of an empty scan it refuses."""
+    from evaluation.harness import _payload
+
+    missing = dg.parse_spec(spec).missing_sensors
+    assert missing == {spec.removeprefix("no-")}
+    payload = _payload(read_synthtown(town).run("q_sun"), 1, None, missing)
+    assert (payload.image is not None, payload.points is not None) == sent
+    assert dg.parse_spec("lidar-beams=8").missing_sensors == frozenset()
