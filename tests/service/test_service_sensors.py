@@ -64,7 +64,8 @@ def test_batch_sensors_and_mixed_batches(robust_server):
         mixed = _parts(frames, send_points=False) + _parts(frames[:2], send_image=False)
         refused = http.post("/v1/query/batch", files=mixed)
         assert refused.status_code == 422 and "batch-mismatch" in refused.json()["type"]
-        nothing = http.post("/v1/query", data={"meta": "{}"})
+        # multipart with the meta part alone (a urlencoded form is refused earlier, 415, by the guard)
+        nothing = http.post("/v1/query", files=[("meta", (None, b"{}", "application/json"))])
         assert nothing.status_code == 422 and "missing-sensor" in nothing.json()["type"]
         described = http.post("/v1/descriptors", files=_parts(frames[:1], send_image=False))
         assert described.status_code == 200 and described.json()["sensors"] == ["lidar"]
