@@ -24,23 +24,12 @@ class ServiceMetrics:
             buckets=LATENCY_BUCKETS,
             registry=self.registry,
         )
-        self.descriptor_seconds = Histogram(
-            "prfusion_descriptor_seconds",
-            "wall time of one model forward pass (one micro-batch)",
-            buckets=LATENCY_BUCKETS,
-            registry=self.registry,
+        self.descriptor_seconds = self._histogram(
+            "prfusion_descriptor_seconds", "wall time of one model forward pass (one micro-batch)"
         )
-        self.search_seconds = Histogram(
-            "prfusion_search_seconds",
-            "index search time per request",
-            buckets=LATENCY_BUCKETS,
-            registry=self.registry,
-        )
-        self.batch_size = Histogram(
-            "prfusion_inference_batch_size",
-            "frames per model forward pass",
-            buckets=BATCH_BUCKETS,
-            registry=self.registry,
+        self.search_seconds = self._histogram("prfusion_search_seconds", "index search time per request")
+        self.batch_size = self._histogram(
+            "prfusion_inference_batch_size", "frames per model forward pass", BATCH_BUCKETS
         )
         self.places = Gauge("prfusion_places", "places in the index", registry=self.registry)
         self.ready = Gauge("prfusion_ready", "1 once model and index are loaded", registry=self.registry)
@@ -49,6 +38,10 @@ class ServiceMetrics:
             "inference worker processes started again after dying",
             registry=self.registry,
         )
+
+    def _histogram(self, name: str, documentation: str, buckets: tuple = LATENCY_BUCKETS) -> Histogram:
+        """An unlabelled histogram in this instance's registry."""
+        return Histogram(name, documentation, buckets=buckets, registry=self.registry)
 
     def observe_request(self, method: str, route: str, status: int, seconds: float) -> None:
         labels = (method, route, str(status))

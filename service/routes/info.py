@@ -58,24 +58,24 @@ async def info(request: Request, state: ServiceState = Depends(service_state)) -
     )
 
 
-@router.post(
-    "/v1/admin/snapshot",
-    summary="write a FAISS snapshot now",
-    dependencies=[Depends(require_admin)],
-    responses=problem_responses(401, 403, 503),
-)
-async def snapshot(state: ServiceState = Depends(ready_service)) -> dict[str, Any]:
-    return _json_safe(await state.in_store(state.store.snapshot), state.settings.data_dir)
+def _admin_store_action(action: str, summary: str):
+    """POST /v1/admin/ACTION: run the store's method ACTION (an admin maintenance action) and answer its
+    result; the endpoint is named ACTION (its OpenAPI operation id as before)."""
+
+    async def endpoint(state: ServiceState = Depends(ready_service)) -> dict[str, Any]:
+        return _json_safe(await state.in_store(getattr(state.store, action)), state.settings.data_dir)
+
+    endpoint.__name__ = endpoint.__qualname__ = action
+    return router.post(
+        f"/v1/admin/{action}",
+        summary=summary,
+        dependencies=[Depends(require_admin)],
+        responses=problem_responses(401, 403, 503),
+    )(endpoint)
 
 
-@router.post(
-    "/v1/admin/rebuild",
-    summary="rebuild the ANN index from SQLite",
-    dependencies=[Depends(require_admin)],
-    responses=problem_responses(401, 403, 503),
-)
-async def rebuild(state: ServiceState = Depends(ready_service)) -> dict[str, Any]:
-    return _json_safe(await state.in_store(state.store.rebuild), state.settings.data_dir)
+snapshot = _admin_store_action("snapshot", "write a FAISS snapshot now")
+rebuild = _admin_store_action("rebuild", "rebuild the ANN index from SQLite")
 
 
 def storage_bytes(data_dir: Path) -> dict[str, int]:

@@ -186,15 +186,12 @@ def test_payload_batches_respect_count_and_bytes():
 
 def test_degrade_applies_to_queries_only_and_gets_its_own_cache_key(live_server, dataset_dir, tmp_path):
     report = run_evaluation(
-        EvalOptions(
-            server=live_server.url,
-            dataset=dataset_dir,
-            token=OPERATOR_TOKEN,
-            out=tmp_path,
-            k=5,
+        operator_options(
+            live_server,
+            dataset_dir,
+            tmp_path,
             degrade="cam-exposure=0.5,lidar-noise=0.05",
             seed=3,
-            progress=False,
             section="degraded",
         )
     )
@@ -202,17 +199,7 @@ def test_degrade_applies_to_queries_only_and_gets_its_own_cache_key(live_server,
     assert report["query_count"] == 8 and report["enrollment"]["enrolled_now"] == 6
     header = json.loads((tmp_path / CACHE_NAME).read_text().splitlines()[0])
     assert header["cache_key"]["degrade"] == {"spec": "lidar-noise=0.05,cam-exposure=0.5", "seed": 3}
-    clean = run_evaluation(
-        EvalOptions(
-            server=live_server.url,
-            dataset=dataset_dir,
-            token=OPERATOR_TOKEN,
-            out=tmp_path,
-            k=5,
-            progress=False,
-            section="degraded",
-        )
-    )
+    clean = run_evaluation(operator_options(live_server, dataset_dir, tmp_path, section="degraded"))
     assert clean["degrade"] is None and clean["enrollment"]["enrolled_now"] == 0  # the map is shared
 
 
