@@ -31,7 +31,7 @@ import httpx
 
 from index.milvus_local import LocalMilvus
 from tools.server import ServerProcess
-from tools.soak import Ledger, multipart, soak_frame, stored_place_ids
+from tools.soak import Ledger, multipart, place_batch, soak_frame, stored_place_ids
 
 SECTION = "drill"
 
@@ -42,12 +42,7 @@ def enroll_until(server: ServerProcess, ledger: Ledger, name: str, seeds, stop: 
         for n in itertools.count():
             if stop.is_set():
                 return
-            ids = [f"{name}-{n}-{i}" for i in range(8)]
-            frame_seeds = [next(seeds) for _ in ids]
-            metas = [
-                {"place_id": pid, "section": SECTION, "x": float(s), "y": 0.0}
-                for pid, s in zip(ids, frame_seeds, strict=True)
-            ]
+            ids, frame_seeds, metas = place_batch(name, n, 8, seeds, SECTION)
             with ledger.lock:
                 ledger.in_flight.append(ids)
             try:

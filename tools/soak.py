@@ -20,6 +20,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -56,6 +57,19 @@ def poisoned_frame(seed: int) -> tuple[bytes, bytes]:
     """A frame the server must refuse (10 points < the 64 minimum): its whole batch must be refused."""
     png, _ = soak_frame(seed)
     return png, np.zeros((10, 4), np.float32).tobytes()
+
+
+def place_batch(
+    name: str, n: int, size: int, seeds: Iterator[int], section: str = SECTION
+) -> tuple[list[str], list[int], list[dict]]:
+    """Batch N of enroller NAME: SIZE place ids, their frame seeds (the next of SEEDS) and metadata."""
+    ids = [f"{name}-{n}-{i}" for i in range(size)]
+    frame_seeds = [next(seeds) for _ in ids]
+    metas = [
+        {"place_id": pid, "section": section, "x": float(s), "y": 0.0}
+        for pid, s in zip(ids, frame_seeds, strict=True)
+    ]
+    return ids, frame_seeds, metas
 
 
 def multipart(frames: list[tuple[bytes, bytes]], metas: list[dict]) -> list[tuple[str, tuple]]:
@@ -260,16 +274,11 @@ def _enroller(
     with httpx.Client(base_url=server.url, headers=server.headers, timeout=30) as client:
         n = 0
         while not stop.is_set():
-            ids = [f"{name}-{n}-{i}" for i in range(batch)]
-            frame_seeds = [next(seeds) for _ in ids]
+            ids, frame_seeds, metas = place_batch(name, n, batch, seeds)
             poisoned = rng.random() < 0.25
             frames = [soak_frame(s) for s in frame_seeds]
             if poisoned:
                 frames[-1] = poisoned_frame(frame_seeds[-1])
-            metas = [
-                {"place_id": pid, "section": SECTION, "x": float(s), "y": 0.0}
-                for pid, s in zip(ids, frame_seeds, strict=True)
-            ]
             with ledger.lock:
                 ledger.in_flight.append(ids)
             try:
