@@ -22,7 +22,7 @@ import itertools
 
 import numpy as np
 
-from synth.mesh import Material, MeshBuilder, box, prism
+from synth.mesh import MeshBuilder
 from synth.town import (
     BUILDING_SETBACK,
     FURNITURE_OFFSET,
@@ -34,6 +34,8 @@ from synth.town import (
     Town,
     _add_ground,
     _plan_parking,
+    add_box_building,
+    add_lamp,
     left_normal,
     plan_route,
     rng_for,
@@ -134,31 +136,12 @@ def look_at(segments: list[tuple[float, int, np.ndarray]], s: float) -> tuple[in
 
 
 def _add_hard_building(builder: MeshBuilder, centre, size, yaw, height, style_id, wall, object_id) -> None:
-    style = STYLES[style_id]
-    v, f, tangent = box(centre, size, 0.0, height, yaw)
-    roof, walls = slice(0, 4), slice(4, 12)
-    builder.add(v, f[roof], Material.ROOF, style.roof_colour, style=style_id, object_id=object_id)
-    builder.add(
-        v,
-        f[walls],
-        Material.FACADE,
-        wall,
-        style=style_id,
-        object_id=object_id,
-        tangent=tangent[walls],
-        reflectivity=HARD_REFLECTIVITY,
-    )
+    add_box_building(builder, centre, size, yaw, height, style_id, wall, object_id, HARD_REFLECTIVITY)
 
 
 def _add_lamp(builder: MeshBuilder, base: np.ndarray, nrm: np.ndarray, object_id: int) -> list[float]:
     h = 7.0
-    builder.add(*prism(base, 0.12, 0.0, h, sides=6), Material.POLE, (0.35, 0.36, 0.38), object_id=object_id)
-    head = base - nrm * 1.6
-    yaw = float(np.arctan2(nrm[1], nrm[0]))
-    v, f, _ = box((base + head) / 2, (1.7, 0.12), h - 0.15, h, yaw)
-    builder.add(v, f, Material.POLE, (0.35, 0.36, 0.38), object_id=object_id)
-    v, f, _ = box(head, (0.7, 0.35), h - 0.35, h - 0.1, yaw)
-    builder.add(v, f, Material.LAMP, (0.85, 0.85, 0.75), object_id=object_id)
+    head = add_lamp(builder, base, nrm, h, object_id)
     return [float(head[0]), float(head[1]), h - 0.4]
 
 

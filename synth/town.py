@@ -516,19 +516,40 @@ def _add_building(builder, centre, size, yaw, style_id, rng, object_id, max_floo
     wall = np.asarray(style.wall_colours[int(rng.integers(len(style.wall_colours)))]) * rng.uniform(
         0.93, 1.07
     )
+    add_box_building(
+        builder, centre, size, yaw, height, style_id, np.clip(wall, 0, 1), object_id, style.reflectivity
+    )
+
+
+def add_box_building(
+    builder: MeshBuilder, centre, size, yaw, height, style_id: int, wall, object_id: int, reflectivity: float
+) -> None:
+    """A box building: the style's roof on top, facades of colour ``wall`` with ``reflectivity``."""
     v, f, tangent = box(centre, size, 0.0, height, yaw)
     roof, walls = slice(0, 4), slice(4, 12)
-    builder.add(v, f[roof], Material.ROOF, style.roof_colour, style=style_id, object_id=object_id)
+    builder.add(v, f[roof], Material.ROOF, STYLES[style_id].roof_colour, style=style_id, object_id=object_id)
     builder.add(
         v,
         f[walls],
         Material.FACADE,
-        np.clip(wall, 0, 1),
+        wall,
         style=style_id,
         object_id=object_id,
         tangent=tangent[walls],
-        reflectivity=style.reflectivity,
+        reflectivity=reflectivity,
     )
+
+
+def add_lamp(builder: MeshBuilder, base: np.ndarray, nrm: np.ndarray, h: float, object_id: int) -> np.ndarray:
+    """A street light of height ``h`` at ``base``, its arm reaching ``nrm`` * -1.6 m; returns the head."""
+    builder.add(*prism(base, 0.12, 0.0, h, sides=6), Material.POLE, (0.35, 0.36, 0.38), object_id=object_id)
+    head = base - nrm * 1.6
+    yaw = float(np.arctan2(nrm[1], nrm[0]))
+    v, f, _ = box((base + head) / 2, (1.7, 0.12), h - 0.15, h, yaw)
+    builder.add(v, f, Material.POLE, (0.35, 0.36, 0.38), object_id=object_id)
+    v, f, _ = box(head, (0.7, 0.35), h - 0.35, h - 0.1, yaw)
+    builder.add(v, f, Material.LAMP, (0.85, 0.85, 0.75), object_id=object_id)
+    return head
 
 
 def _add_street_furniture(
@@ -548,14 +569,7 @@ def _add_street_furniture(
             s += rng.uniform(22.0, 40.0)
             if not clearance.clear(base - nrm * 1.6, e):  # the lamp head overhangs the road
                 continue
-            builder.add(*prism(base, 0.12, 0.0, h, sides=6), Material.POLE, (0.35, 0.36, 0.38), object_id=e)
-            head = base - nrm * 1.6
-            arm_c = (base + head) / 2
-            yaw = float(np.arctan2(nrm[1], nrm[0]))
-            v, f, _ = box(arm_c, (1.7, 0.12), h - 0.15, h, yaw)
-            builder.add(v, f, Material.POLE, (0.35, 0.36, 0.38), object_id=e)
-            v, f, _ = box(head, (0.7, 0.35), h - 0.35, h - 0.1, yaw)
-            builder.add(v, f, Material.LAMP, (0.85, 0.85, 0.75), object_id=e)
+            head = add_lamp(builder, base, nrm, h, e)
             lamps.append([head[0], head[1], h - 0.4])
         if rng.random() < 0.5:  # utility poles on the other side, irregular
             s = rng.uniform(5.0, 15.0)
