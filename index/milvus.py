@@ -222,16 +222,20 @@ class MilvusPlaceStore:
                 metric_type="L2",
                 params=self._index_build,
             )
-            client.create_collection(
-                self.collection,
-                schema=schema,
-                index_params=index,
-                consistency_level=self.consistency,
-                timeout=self.timeout_s * 6,
-            )
+            self._create_collection(self.collection, schema, index)
             logger.info("created Milvus collection %s (%s index)", self.collection, self._index_type)
         client.load_collection(self.collection, timeout=self.timeout_s * 12)
         self._read_index_type()
+
+    def _create_collection(self, name: str, schema: Any, index: Any) -> None:
+        """Create collection ``name`` with this store's consistency level."""
+        self._client.create_collection(
+            name,
+            schema=schema,
+            index_params=index,
+            consistency_level=self.consistency,
+            timeout=self.timeout_s * 6,
+        )
 
     def _check_collection(self, described: dict) -> None:
         try:
@@ -293,13 +297,7 @@ class MilvusPlaceStore:
             schema.add_field("unused", DataType.FLOAT_VECTOR, dim=2)
             index = client.prepare_index_params()
             index.add_index(field_name="unused", index_type="FLAT", metric_type="L2")
-            client.create_collection(
-                self.rigs_collection,
-                schema=schema,
-                index_params=index,
-                consistency_level=self.consistency,
-                timeout=self.timeout_s * 6,
-            )
+            self._create_collection(self.rigs_collection, schema, index)
         client.load_collection(self.rigs_collection, timeout=self.timeout_s * 12)
 
     # ---- calls -----------------------------------------------------------------------------------

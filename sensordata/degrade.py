@@ -230,43 +230,35 @@ class DegradeSpec:
 
     def points(self, points: np.ndarray, seed: int, run: str, index: int) -> np.ndarray:
         """The degraded scan of frame ``index`` of ``run``."""
-        out = np.asarray(points, dtype=np.float32)
-        for key, value in self.steps:
-            if KEYS[key].sensor != "lidar":
-                continue
-            rng = frame_rng(seed, run, index, key)
-            if key == "lidar-beams":
-                out = keep_beams(out, int(value))
-            elif key == "lidar-range":
-                out = limit_range(out, float(value))
-            elif key == "lidar-sector":
-                out = occlude_sector(out, float(value), float(rng.uniform(0.0, 360.0)))
-            elif key == "lidar-drop":
-                out = drop_points(out, float(value), rng)
-            elif key == "lidar-noise":
-                out = range_noise(out, float(value), rng)
-            elif key == "no-lidar":
-                out = no_points(out)
+        out = self._apply("lidar", np.asarray(points, dtype=np.float32), seed, run, index)
         return np.ascontiguousarray(out, dtype=np.float32)
 
     def image(self, image: np.ndarray, seed: int, run: str, index: int) -> np.ndarray:
         """The degraded image of frame ``index`` of ``run``."""
-        out = np.asarray(image, dtype=np.uint8)
+        return self._apply("camera", np.asarray(image, dtype=np.uint8), seed, run, index)
+
+    def _apply(self, sensor: str, out: np.ndarray, seed: int, run: str, index: int) -> np.ndarray:
+        """The steps for ``sensor`` applied in order to ``out``, each with its own frame generator."""
         for key, value in self.steps:
-            if KEYS[key].sensor != "camera":
-                continue
-            rng = frame_rng(seed, run, index, key)
-            if key == "cam-exposure":
-                out = exposure(out, float(value))
-            elif key == "cam-blur":
-                out = motion_blur(out, int(value))
-            elif key == "cam-occlude":
-                out = occlude_region(out, float(value), rng)
-            elif key == "cam-jpeg":
-                out = jpeg_recompress(out, int(value))
-            elif key == "no-camera":
-                out = no_image(out)
+            if KEYS[key].sensor == sensor:
+                out = _STEPS[key](out, value, frame_rng(seed, run, index, key))
         return out
+
+
+# How each key degrades its sensor's data: (data, value, the step's frame generator) -> data.
+_STEPS: dict[str, Callable[[np.ndarray, Any, np.random.Generator], np.ndarray]] = {
+    "lidar-beams": lambda out, value, rng: keep_beams(out, int(value)),
+    "lidar-range": lambda out, value, rng: limit_range(out, float(value)),
+    "lidar-sector": lambda out, value, rng: occlude_sector(out, float(value), float(rng.uniform(0.0, 360.0))),
+    "lidar-drop": lambda out, value, rng: drop_points(out, float(value), rng),
+    "lidar-noise": lambda out, value, rng: range_noise(out, float(value), rng),
+    "no-lidar": lambda out, value, rng: no_points(out),
+    "cam-exposure": lambda out, value, rng: exposure(out, float(value)),
+    "cam-blur": lambda out, value, rng: motion_blur(out, int(value)),
+    "cam-occlude": lambda out, value, rng: occlude_region(out, float(value), rng),
+    "cam-jpeg": lambda out, value, rng: jpeg_recompress(out, int(value)),
+    "no-camera": lambda out, value, rng: no_image(out),
+}
 
 
 def frame_rng(seed: int, run: str, index: int, key: str) -> np.random.Generator:
