@@ -18,27 +18,23 @@ every junction. Parked cars still change from drive to drive, as in the normal t
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 
 from synth.mesh import MeshBuilder
 from synth.town import (
     BUILDING_SETBACK,
     FURNITURE_OFFSET,
-    SIDEWALK_HALF_WIDTH,
     STYLES,
-    Occupancy,
     RoadClearance,
     RoadNetwork,
     Town,
-    _add_ground,
     _plan_parking,
     add_box_building,
     add_lamp,
     left_normal,
     plan_route,
     rng_for,
+    start_town,
 )
 
 BLOCK_M = 90.0  # road spacing of the regular grid
@@ -150,13 +146,7 @@ def hard_town(seed: int, grid: int, route_length_m: float) -> Town:
     `SynthTown.plan` draws it) is ``route_length_m`` long."""
     roads = regular_network(grid)
     route = plan_route(roads, route_length_m, rng_for(seed, "route"))
-    lo, hi = roads.nodes.min(0) - 60.0, roads.nodes.max(0) + 60.0
-    occupancy = Occupancy(lo, hi)
-    for poly in roads.polylines:
-        for p0, p1 in itertools.pairwise(poly):
-            occupancy.mark_corridor(p0, p1, SIDEWALK_HALF_WIDTH + 0.5)
-    builder = MeshBuilder()
-    _add_ground(builder, roads, lo, hi)
+    lo, hi, occupancy, builder = start_town(roads)
     geometries = [geometry_template(seed, g) for g in range(GEOMETRY_TEMPLATES)]
     looks = [appearance_template(seed, a) for a in range(APPEARANCE_TEMPLATES)]
     n_buildings, lamps = 0, []

@@ -359,13 +359,7 @@ class Town:
         """Build the town for ``seed`` (``grid``×``grid`` road nodes, ~60–115 m blocks)."""
         rng = rng_for(seed, "town")
         roads = make_road_network(rng, grid)
-        lo, hi = roads.nodes.min(0) - 60.0, roads.nodes.max(0) + 60.0
-        occupancy = Occupancy(lo, hi)
-        for poly in roads.polylines:
-            for p0, p1 in itertools.pairwise(poly):
-                occupancy.mark_corridor(p0, p1, SIDEWALK_HALF_WIDTH + 0.5)
-        builder = MeshBuilder()
-        _add_ground(builder, roads, lo, hi)
+        lo, hi, occupancy, builder = start_town(roads)
         n_buildings = _add_buildings(builder, roads, occupancy, rng)
         clearance = RoadClearance(roads)
         lamps = _add_street_furniture(builder, roads, clearance, rng)
@@ -422,6 +416,19 @@ class Town:
     def scene_mesh(self, season: str, drive_seed: int | str) -> Mesh:
         """The whole mesh for one drive: static town + that drive's foliage and cars."""
         return Mesh.concatenate([self.static, self.dynamic_mesh(season, drive_seed)])
+
+
+def start_town(roads: RoadNetwork) -> tuple[np.ndarray, np.ndarray, Occupancy, MeshBuilder]:
+    """The bounds of a town on ``roads`` (60 m beyond its nodes), its occupancy with the roads and
+    sidewalks marked, and a mesh builder holding its ground."""
+    lo, hi = roads.nodes.min(0) - 60.0, roads.nodes.max(0) + 60.0
+    occupancy = Occupancy(lo, hi)
+    for poly in roads.polylines:
+        for p0, p1 in itertools.pairwise(poly):
+            occupancy.mark_corridor(p0, p1, SIDEWALK_HALF_WIDTH + 0.5)
+    builder = MeshBuilder()
+    _add_ground(builder, roads, lo, hi)
+    return lo, hi, occupancy, builder
 
 
 def _add_ground(builder: MeshBuilder, roads: RoadNetwork, lo: np.ndarray, hi: np.ndarray) -> None:
