@@ -129,6 +129,23 @@ def copy_bandwidth_gbs(megabytes: int = 512) -> float:
     return round(2 * src.nbytes / best / 1e9, 2)
 
 
+def _ann_rows(
+    query_sets: dict[str, np.ndarray],
+    truth: dict[str, np.ndarray],
+    build_threads: int,
+    top1: Callable[[np.ndarray], np.ndarray],
+    search_k: Callable[[np.ndarray], object],
+    head: dict,
+    memory: dict,
+    settings: dict,
+) -> Iterator[dict]:
+    """One result row per query set of an ANN index: ``head``, the measurements, ``memory``, the query set
+    and the index ``settings``."""
+    for name, queries in query_sets.items():
+        measured = measure_ann(top1, search_k, queries, truth[name], build_threads)
+        yield {**head, **measured, **memory, "queries": name, **settings, "threads_single_query": 1}
+
+
 def measure_ann(
     top1: Callable[[np.ndarray], np.ndarray],
     search_k: Callable[[np.ndarray], object],
@@ -215,28 +232,21 @@ def bench_faiss(args: argparse.Namespace, places: int, build_threads: int) -> It
     hnsw_index_mb = (places * args.dim * 4 + graph.neighbors.size() * 4 + graph.offsets.size() * 8) / 2**20
     for ef in [int(v) for v in args.ef_search.split(",")]:
         hnsw.hnsw.efSearch = max(ef, args.k)
-        for name, queries in query_sets.items():
-            measured = measure_ann(
-                lambda q, h=hnsw: h.search(q, 1)[1][:, 0],
-                functools.partial(hnsw.search, k=args.k),
-                queries,
-                truth[name],
-                build_threads,
-            )
-            yield {
-                "index": "hnsw",
-                **common,
-                "add_per_s": round(places / hnsw_add_s),
-                **measured,
-                "memory_mb": round(hnsw_mb, 1),
-                "index_mb": round(hnsw_index_mb, 1),
-                "queries": name,
+        yield from _ann_rows(
+            query_sets,
+            truth,
+            build_threads,
+            lambda q, h=hnsw: h.search(q, 1)[1][:, 0],
+            functools.partial(hnsw.search, k=args.k),
+            {"index": "hnsw", **common, "add_per_s": round(places / hnsw_add_s)},
+            {"memory_mb": round(hnsw_mb, 1), "index_mb": round(hnsw_index_mb, 1)},
+            {
                 "hnsw_m": args.hnsw_m,
                 "ef_construction": args.ef_construction,
                 "ef_search": hnsw.hnsw.efSearch,
                 "build_s": round(hnsw_add_s, 1),
-                "threads_single_query": 1,
-            }
+            },
+        )
     del hnsw, database
     gc.collect()
 
@@ -271,29 +281,23 @@ def bench_ivf(
         sweep = [int(v) for v in args.nprobe.split(",")]
     for nprobe in sweep:
         index.config = dataclasses.replace(config, ivf_nprobe=nprobe)
-        for name, queries in query_sets.items():
-            measured = measure_ann(
-                lambda q, i=index: np.asarray([hits[0].seq for hits in i.search(q, 1)]),
-                functools.partial(index.search, k=args.k),
-                queries,
-                truth[name],
-                build_threads,
-            )
-            yield {
-                "index": "ivf",
-                **common,
-                "add_per_s": round(places / build_s),
-                **measured,
-                "memory_mb": round(memory_mb, 1),
-                "queries": name,
+        yield from _ann_rows(
+            query_sets,
+            truth,
+            build_threads,
+            lambda q, i=index: np.asarray([hits[0].seq for hits in i.search(q, 1)]),
+            functools.partial(index.search, k=args.k),
+            {"index": "ivf", **common, "add_per_s": round(places / build_s)},
+            {"memory_mb": round(memory_mb, 1)},
+            {
                 "ivf": ivf_factory_string(args.dim, nlist),
                 "ivf_nlist": nlist,
                 "ivf_nprobe": min(nprobe, nlist),
                 "ivf_k_factor": config.ivf_k_factor,
                 "default_nprobe": config.nprobe_for(nlist),
                 "build_s": round(build_s, 1),
-                "threads_single_query": 1,
-            }
+            },
+        )
     del index
     gc.collect()
 
