@@ -67,22 +67,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bars")
 
 
+# The EvalOptions that are the flag of the same name as given.
+_SAME_NAMED_OPTIONS = (
+    "server",
+    "dataset",
+    "token",
+    "out",
+    "k",
+    "batch_size",
+    "section",
+    "robustness",
+    "noise_alphas",
+    "extrinsic_grid",
+    "robustness_stride",
+    "seed",
+    "degrade",
+)
+
+
 def main(args: argparse.Namespace) -> int:
     options = EvalOptions(
-        server=args.server,
-        dataset=args.dataset,
-        token=args.token,
-        out=args.out,
-        k=args.k,
-        batch_size=args.batch_size,
+        **{name: getattr(args, name) for name in _SAME_NAMED_OPTIONS},
         max_batch_bytes=int(args.max_batch_mib * 2**20),
-        section=args.section,
-        robustness=args.robustness,
-        noise_alphas=args.noise_alphas,
-        extrinsic_grid=args.extrinsic_grid,
-        robustness_stride=args.robustness_stride,
-        seed=args.seed,
-        degrade=args.degrade,
         timeout_s=args.timeout,
         progress=not args.no_progress,
         command=_command_line(args),

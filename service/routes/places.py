@@ -44,20 +44,9 @@ def _enrolled(result: EnrollResult) -> EnrolledPlace:
 
 
 def place_metadata(record: PlaceRecord) -> PlaceMetadata:
-    return PlaceMetadata(
-        place_id=record.place_id,
-        section=record.section,
-        x=record.x,
-        y=record.y,
-        z=record.z,
-        yaw=record.yaw,
-        rig_id=record.rig_id,
-        timestamp=record.timestamp,
-        tags=dict(record.tags),
-        seq=record.seq,
-        created_at=record.created_at,
-        frame_sha256=record.frame_sha256,
-    )
+    """Every field of PlaceMetadata copied from the record of the same name (the tags as a new dict)."""
+    fields = {name: getattr(record, name) for name in PlaceMetadata.model_fields}
+    return PlaceMetadata(**{**fields, "tags": dict(record.tags)})
 
 
 @router.post(
