@@ -315,14 +315,7 @@ def bench_store(args: argparse.Namespace, places: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="prfusion-bench-") as data_dir:
         store = PlaceStore(data_dir, args.dim, "bench", flat_max=places, snapshot_every=0)
         batch = 64
-        started = time.perf_counter()
-        for start in tqdm(range(0, places, batch), desc=f"store add {places}", unit="batch", file=sys.stderr):
-            records = [
-                PlaceRecord(f"p{i:08d}", f"s{i // 1000}", float(i), 0.0, database[i], f"frame{i}")
-                for i in range(start, min(start + batch, places))
-            ]
-            store.add(records)
-        add_s = time.perf_counter() - started
+        add_s = _enrol(store, "store", database, PlaceRecord, batch)
         faiss.omp_set_num_threads(1)  # the service setting (index/threads.py)
         samples = time_single_queries(lambda q: store.search(q, args.k), queries)
         section_samples = time_single_queries(lambda q: store.search(q, args.k, section="s0"), queries)
