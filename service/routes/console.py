@@ -125,11 +125,14 @@ def install_console(app: FastAPI) -> None:
     title = app.title
     oauth_redirect = "/docs/oauth2-redirect"
 
+    def page(name: str) -> dict[str, str]:
+        """What both documentation pages are given: the schema's URL and a title naming the page."""
+        return {"openapi_url": openapi_url, "title": f"{title} - {name}"}
+
     @app.get("/docs", include_in_schema=False)
     async def swagger_ui() -> HTMLResponse:
         return get_swagger_ui_html(
-            openapi_url=openapi_url,
-            title=f"{title} - API docs",
+            **page("API docs"),
             swagger_js_url=f"{VENDOR}/swagger-ui/swagger-ui-bundle.js",
             swagger_css_url=f"{VENDOR}/swagger-ui/swagger-ui.css",
             swagger_favicon_url=f"{STATIC_PREFIX}/favicon.svg",
@@ -143,8 +146,7 @@ def install_console(app: FastAPI) -> None:
     @app.get("/redoc", include_in_schema=False)
     async def redoc() -> HTMLResponse:
         return get_redoc_html(
-            openapi_url=openapi_url,
-            title=f"{title} - ReDoc",
+            **page("ReDoc"),
             redoc_js_url=f"{VENDOR}/redoc/redoc.standalone.js",
             redoc_favicon_url=f"{STATIC_PREFIX}/favicon.svg",
             with_google_fonts=False,
