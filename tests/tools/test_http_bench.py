@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from service import bench
+from tools import http_bench as bench
 
 
 def test_bench_runs_every_level_without_errors(tiny_checkpoint):
