@@ -49,7 +49,8 @@ def main() -> None:
         page.click("#query-submit")
         page.locator("#query-results figure.match").first.click()
         images = "[...document.querySelectorAll('#query-results img, #place-thumb')]"
-        page.wait_for_function(f"{images}.every(i => i.naturalWidth > 0)")
+        while not page.evaluate(f"{images}.every(i => i.naturalWidth > 0)"):  # outside the page's CSP
+            page.wait_for_timeout(100)
         page.evaluate("window.prfusionConsole.map.fit()")
         page.wait_for_timeout(300)  # one animation frame for the canvas
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import time
 
 import httpx
 import pytest
@@ -54,7 +55,7 @@ def test_reader_sees_sections_and_map_but_no_write_controls(page):
     expect(page.locator("#place-record dd[data-key='place_id']")).to_have_text("seed-2")
     thumb = page.locator("#place-thumb")
     expect(thumb).to_be_visible()
-    page.wait_for_function("document.getElementById('place-thumb').naturalWidth > 0")
+    _wait_until(page, "document.getElementById('place-thumb').naturalWidth > 0")
     expect(page.locator("#delete-place")).to_be_hidden()
     expect(page.locator("#health dd[data-key='places']")).to_have_text(re.compile(r"\d+"))
 
@@ -74,7 +75,7 @@ def test_map_zooms_at_the_cursor_pans_by_drag_and_fits_again(page):
 
     page.mouse.move(cx, cy)
     page.mouse.wheel(0, -300)  # zoom in around the cursor: places move away from it
-    page.wait_for_function(f"Math.abs({position}.x - {fitted['x']}) > 1")
+    _wait_until(page, f"Math.abs({position}.x - {fitted['x']}) > 1")
     zoomed = page.evaluate(position)
     assert from_centre(zoomed) > 1.3 * from_centre(fitted)
 
@@ -135,9 +136,9 @@ def test_operator_enrols_a_folder_queries_and_deletes(page, live, synthtown_run)
     distance = float(re.search(r"d=([0-9.eE+-]+)", first.inner_text()).group(1))
     assert distance < 1e-3
     expect(page.locator("#query-timing")).to_contain_text("server time")
-    page.wait_for_function(
-        "[...document.querySelectorAll('#query-results img')].every(i => i.naturalWidth > 0)"
-    )
+    # Polled from Python: wait_for_function's polling compiles its predicate with eval, which the
+    # page's CSP (script-src 'self') refuses whenever the first check is not already true.
+    _wait_until(page, "[...document.querySelectorAll('#query-results img')].every(i => i.naturalWidth > 0)")
     expect(page.locator("#map")).not_to_have_attribute("data-hits", "0")
 
     # Delete it: the confirmation names it; afterwards it is gone from the map and from the API.
@@ -232,3 +233,11 @@ def test_operator_deletes_a_section_after_a_confirmation_naming_it(page, live):
     expect(page.locator("#sections-list li[data-section='typed']")).to_have_count(0)
     sections = httpx.get(f"{live.url}/v1/sections", headers=auth("reader"), timeout=10).json()["sections"]
     assert "typed" not in {s["section"] for s in sections}
+
+
+def _wait_until(page, expression: str, timeout_s: float = 60.0) -> None:
+    """Poll a JavaScript expression until it is truthy (page.evaluate runs outside the page's CSP)."""
+    deadline = time.monotonic() + timeout_s
+    while not page.evaluate(expression):
+        assert time.monotonic() < deadline, f"not true within {timeout_s:.0f} s: {expression}"
+        time.sleep(0.1)
