@@ -24,6 +24,15 @@ def augment_image(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+def darken_image(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Dusk or night: a gamma of 1.3-2.5 and a gain of 0.2-0.7 crush the shadows, then the sensor noise a
+    dark exposure brings (σ 2-8 grey levels)."""
+    img = image.astype(np.float32) / 255.0
+    img = np.power(img, rng.uniform(1.3, 2.5)) * rng.uniform(0.2, 0.7)
+    img = img * 255.0 + rng.normal(0.0, rng.uniform(2.0, 8.0), size=img.shape).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
 def augment_points(
     points: np.ndarray,
     calib: Calibration | None,

@@ -45,6 +45,14 @@ class Batch:
         )
 
 
+def presence(batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per frame, whether it has its image and its points (a Batch without the flags has both)."""
+    present = torch.ones_like(batch.has_calib)
+    has_image = present if batch.has_image is None else batch.has_image
+    has_points = present if batch.has_points is None else batch.has_points
+    return has_image, has_points
+
+
 def collate(frames: Sequence[PreparedFrame]) -> Batch:
     """The numpy batch of ``collate_arrays`` (shared with the on-board extractor) as tensors."""
     return Batch(**{name: torch.from_numpy(array) for name, array in collate_arrays(frames).items()})

@@ -220,6 +220,15 @@ class TrainingConfig(_Section):
     # Also save the resume state every N steps within an epoch (0: at epoch ends only), so a long run
     # interrupted mid-epoch loses at most N steps.
     checkpoint_every: int = 0
+    # The fraction of training images darkened as at dusk or night (model.augment.darken_image: gamma,
+    # gain and sensor noise of their own), on top of the photometric jitter every image gets.
+    night_augment: float = 0.0
+    # True: a pretrained image body's BatchNorm statistics are re-estimated on the training images (its
+    # running means move at BN_MOMENTUM); False keeps ImageNet's.
+    image_bn_adapt: bool = False
+    # A checkpoint whose weights start the run wherever a parameter of the same name and shape exists
+    # (warm start); the rest keeps its initialisation. Recorded with the list of what was loaded.
+    init_from: str | None = None
     seed: int = 0
     # Datasets given by path (any layout `open_dataset` reads) instead of the SynthTown seeds.
     train_data: tuple[str, ...] = ()
@@ -230,7 +239,7 @@ class TrainingConfig(_Section):
         overlap = set(self.train_seeds) & ({self.val_seed} | set(self.eval_seeds))
         if overlap:
             raise ValueError(f"training seeds {sorted(overlap)} are also validation/evaluation towns")
-        for name in ("modality_dropout", "sensor_degradation"):
+        for name in ("modality_dropout", "sensor_degradation", "night_augment"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"training.{name} must be in [0, 1], got {getattr(self, name)!r}")
         if self.image_lr_scale < 0:
@@ -295,6 +304,11 @@ class ModelConfig(_Section):
     # 3D token), trained with modality dropout (training setting ``modality_dropout``), so a fused model
     # answers camera-only and LiDAR-only queries. False: a fused model needs both sensors.
     missing_sensor_path: bool = False
+    # True (fusion head): a fourth block "cam", the image features GeM-pooled before fusion, so the
+    # descriptor keeps a camera-only view of the place that a degraded LiDAR cannot spoil.
+    camera_block: bool = False
+    # True (needs block_weights): model/gate.py's sensor-quality gate scales each unit block per frame.
+    block_gate: bool = False
     lfm_window: tuple[int, int] = (1, 1)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
@@ -308,6 +322,10 @@ class ModelConfig(_Section):
                 raise ValueError(f"block_weights {weights} must map some of {names} to weights >= 0")
             if not any(weights.get(n, 0) > 0 for n in names):
                 raise ValueError(f"block_weights {weights} give every block weight 0")
+        if (self.camera_block or self.block_gate) and self.head != "fusion":
+            raise ValueError("camera_block and block_gate are for the fusion head")
+        if self.block_gate and self.block_weights is None:
+            raise ValueError("block_gate needs block_weights (it scales the unit-normalised blocks)")
         if self.channels % self.attention.heads:
             raise ValueError(f"channels {self.channels} must be divisible by heads {self.attention.heads}")
         if self.preprocess.token_voxel_size_m < self.preprocess.voxel_size_m:
@@ -336,7 +354,8 @@ class ModelConfig(_Section):
         if self.head in ("image", "points"):
             return ("2d",) if self.head == "image" else ("3d",)
         gfm = self.head == "fusion" and self.gfm and self.descriptor_gfm
-        return ("f_gfm", "2d", "3d") if gfm else ("2d", "3d")
+        blocks = ("f_gfm", "2d", "3d") if gfm else ("2d", "3d")
+        return (*blocks, "cam") if self.head == "fusion" and self.camera_block else blocks
 
     @property
     def uses_images(self) -> bool:
@@ -378,6 +397,8 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "image_backbone_kind": "cnn",
     "image_cut_stride": 8,
     "missing_sensor_path": False,
+    "camera_block": False,
+    "block_gate": False,
 }
 
 

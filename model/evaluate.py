@@ -21,6 +21,7 @@ from tqdm import tqdm
 from model.embedder import Embedder
 from model.network import block_columns
 from model.recall import one_percent_n, recall_at_n, top1_hits
+from sensordata.degrade import degrade_dataset, parse_spec
 from sensordata.frame import CONDITIONS, Dataset
 from sensordata.registry import open_dataset
 
@@ -255,6 +256,15 @@ def main(argv: list[str] | None = None) -> int:
         help="what the query frames are given: clean, a degraded LiDAR, or one sensor missing (a checkpoint "
         "that cannot answer so is skipped, with a note)",
     )
+    parser.add_argument(
+        "--degrade",
+        type=parse_spec,
+        default=parse_spec(None),
+        metavar="SPEC",
+        help="degrade the query runs as `prfusion eval --degrade SPEC` does (e.g. lidar-range=20): the "
+        "robustness matrix's cells offline, for quick checks during training",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the --degrade draws (the matrix's: 0)")
     parser.add_argument("--blocks", action="store_true", help="also score each descriptor block on its own")
     parser.add_argument(
         "--block-weights",
@@ -272,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--hits names files by checkpoint stem: give checkpoints with different file names")
     rows_by_town: dict[str, list[dict]] = {}
     for dataset_dir in args.dataset:
-        dataset = open_dataset(dataset_dir)
+        dataset = degrade_dataset(open_dataset(dataset_dir), args.degrade, args.seed)
         rows = []
         for path, embedder in zip(args.checkpoints, embedders, strict=True):
             has_image, has_points = args.query != "no-camera", args.query != "no-lidar"

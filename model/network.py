@@ -12,10 +12,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from model.backbones import ImageBackbone, PointBackbone
-from model.batch import Batch
+from model.batch import Batch, presence
 from model.config import ModelConfig
 from model.efficientnet import PretrainedImageBackbone
 from model.fusion import GlobalFusion, LocalFusion, NeuralDiffusion
+from model.gate import BlockGate
 from model.layers import GeM
 from model.preprocess import PreprocessConfig
 
@@ -28,14 +29,6 @@ def block_columns(config: ModelConfig) -> dict[str, slice]:
 
 def descriptor_dim(config: ModelConfig) -> int:
     return config.channels * len(config.descriptor_blocks)
-
-
-def _presence(batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per frame, whether it has its image and its points (a Batch without the flags has both)."""
-    present = torch.ones_like(batch.has_calib)
-    has_image = present if batch.has_image is None else batch.has_image
-    has_points = present if batch.has_points is None else batch.has_points
-    return has_image, has_points
 
 
 class PlaceNet(nn.Module):
@@ -66,6 +59,14 @@ class PlaceNet(nn.Module):
             )
             self.gem_3d = GeM()
             self.fc_3d = nn.Linear(c, c) if config.descriptor_fc else nn.Identity()
+        self.gem_cam = self.fc_cam = self.block_gate = None
+        if config.camera_block:
+            # The camera's own block: the image features pooled before fusion mixes the LiDAR into them.
+            self.gem_cam = GeM()
+            self.fc_cam = nn.Linear(c, c)
+        if config.block_gate:
+            pre = self.preprocess_config
+            self.block_gate = BlockGate(config.descriptor_blocks, pre.max_range_m, pre.max_tokens_3d)
         self.missing_2d = self.missing_3d = None
         if self.head == "fusion" and config.missing_sensor_path:
             # Learned stand-ins for a missing sensor: one token per image-grid cell, one 3D token.
@@ -117,12 +118,13 @@ class PlaceNet(nn.Module):
         f3d = self.point_backbone(batch) if self.config.uses_points else None
         has_calib = batch.has_calib
         if self.missing_2d is not None and self.missing_3d is not None:
-            has_image, has_points = _presence(batch)
+            has_image, has_points = presence(batch)
             f2d = torch.where(has_image[:, None, None], f2d, self.missing_2d.expand_as(f2d))
             stand_in = self.missing_3d * mask[..., None]
             f3d = torch.where(has_points[:, None, None], f3d, stand_in)
             # The LFM needs both sensors: a frame missing one gets no local fusion.
             has_calib = has_calib & has_image & has_points
+        f_cam = f2d
         if self.head == "fusion":
             if self.gfm_in is not None:
                 f2d, f3d, _ = self.gfm_in(f2d, f3d, mask)
@@ -138,10 +140,12 @@ class PlaceNet(nn.Module):
             parts.append(self.fc_2d(self.gem_2d(f2d)))
         if f3d is not None:
             parts.append(self.fc_3d(self.gem_3d(f3d, mask)))
+        if self.gem_cam is not None and self.fc_cam is not None:
+            parts.append(self.fc_cam(self.gem_cam(f_cam)))
         if self.head == "late" and (batch.has_image is not None or batch.has_points is not None):
             # A missing sensor's block is zero, so the (normalised) descriptor is the present block alone,
             # unit length like any other: docs/MODEL.md § "Queries with one sensor missing".
-            has_image, has_points = _presence(batch)
+            has_image, has_points = presence(batch)
             parts = [parts[0] * has_image[:, None], parts[1] * has_points[:, None]]
         weights = self.config.block_weights
         if weights is not None:
@@ -150,6 +154,9 @@ class PlaceNet(nn.Module):
                 weights.get(name, 0.0) * F.normalize(part, dim=1)
                 for name, part in zip(names, parts, strict=True)
             ]
+        if self.block_gate is not None:
+            gate = self.block_gate(batch)
+            parts = [part * gate[:, b : b + 1] for b, part in enumerate(parts)]
         descriptor = torch.cat(parts, dim=1)
         if self.config.normalize_descriptor:
             descriptor = F.normalize(descriptor, dim=1)

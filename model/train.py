@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.augment import augment_image, augment_points, degrade_image, degrade_points
+from model.augment import augment_image, augment_points, darken_image, degrade_image, degrade_points
 from model.batch import collate
 from model.checkpoint import save_checkpoint
 from model.config import ModelConfig, TrainingConfig, load_config
@@ -58,6 +58,9 @@ CLI_SETTINGS = (
     "sensor_degradation",
     "image_lr_scale",
     "checkpoint_every",
+    "night_augment",
+    "image_bn_adapt",
+    "init_from",
 )
 
 
@@ -113,6 +116,8 @@ def make_batch(
                 points = degrade_points(points, rng)
             else:
                 image = degrade_image(image, rng)
+        if s.night_augment > 0 and not drop_camera and rng.random() < s.night_augment:
+            image = darken_image(image, rng)
         points, calib = augment_points(points, calib, rng)
         frames.append(
             prepare_frame(
@@ -195,9 +200,34 @@ def parameter_groups(model: PlaceNet, settings: TrainingConfig) -> list[dict]:
     return [{"params": rest}] + [{"params": params, "lr": settings.lr * scale} for params, scale in scaled]
 
 
+def warm_start(model: PlaceNet, checkpoint: str) -> dict[str, list[str]]:
+    """Load every tensor of ``checkpoint`` whose name and shape ``model`` has; the names loaded, and the
+    model's tensors left at their initialisation."""
+    stored = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    stored = stored.get("state_dict", stored)
+    own = model.state_dict()
+    loaded = {k: v for k, v in stored.items() if k in own and own[k].shape == v.shape}
+    model.load_state_dict(loaded, strict=False)
+    fresh = sorted(k for k in own if k not in loaded)
+    log.info("warm start from %s: %d tensors loaded, %d fresh %s", checkpoint, len(loaded), len(fresh), fresh)
+    return {"loaded": sorted(loaded), "fresh": fresh}
+
+
+def set_train_mode(model: PlaceNet, settings: TrainingConfig) -> None:
+    """Training mode; with ``image_bn_adapt`` a pretrained image body's BatchNorm layers too (the backbone
+    otherwise keeps them in eval mode)."""
+    model.train()
+    image_backbone = getattr(model, "image_backbone", None)
+    if settings.image_bn_adapt and isinstance(image_backbone, PretrainedImageBackbone):
+        for module in image_backbone.body.modules():
+            if isinstance(module, torch.nn.BatchNorm2d):
+                module.train()
+
+
 def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool, command: str) -> dict:
     torch.manual_seed(settings.seed)
     model = PlaceNet(config)
+    warm = warm_start(model, settings.init_from) if settings.init_from and not resume else None
     optimizer = torch.optim.Adam(
         parameter_groups(model, settings), lr=settings.lr, weight_decay=settings.weight_decay
     )
@@ -249,7 +279,7 @@ def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool
         else samplers
     )
     calibrated = config.uses_calibration
-    modality_names = [name for name in block_columns(config) if name in ("2d", "3d")]
+    modality_names = [name for name in block_columns(config) if name in ("2d", "3d", "cam")]
     modality_blocks = [block_columns(config)[name] for name in modality_names]
     pre = model.preprocess_config
     # The checkpoint's config records the recipe it was trained with (flags included).
@@ -258,7 +288,7 @@ def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool
     started = time.time()
     meta: dict = {}
     for epoch in range(start_epoch, settings.epochs):
-        model.train()
+        set_train_mode(model, settings)
         rng = np.random.default_rng([settings.seed, epoch])
         torch.manual_seed(settings.seed * 1000 + epoch)
         epoch_samplers = daylight_samplers if epoch < settings.daylight_epochs else samplers
@@ -279,7 +309,7 @@ def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool
             stats = batch_hard_triplet_loss(
                 descriptors, xy, settings.margin, settings.positive_m, settings.negative_m
             )
-            present = [batch.has_image if name == "2d" else batch.has_points for name in modality_names]
+            present = [batch.has_points if name == "3d" else batch.has_image for name in modality_names]
             loss = stats.loss + block_losses(descriptors, xy, modality_blocks, settings, present)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -330,6 +360,8 @@ def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool
             "wall_s": round(wall, 1),
             "torch_threads": torch.get_num_threads(),
         }
+        if warm is not None:
+            meta["warm_start"] = {"checkpoint": settings.init_from, "fresh": warm["fresh"]}
         sha = save_checkpoint(out, model, trained_config, meta)
         save_state(epoch, wall, None)
         sidecar = {
@@ -410,6 +442,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         dest="checkpoint_every",
         type=int,
         help="also save the resume state every N steps within an epoch (default 0: epoch ends only)",
+    )
+    parser.add_argument(
+        "--night-augment",
+        dest="night_augment",
+        type=float,
+        help="fraction of training images darkened as at dusk or night (default 0)",
+    )
+    parser.add_argument(
+        "--image-bn-adapt",
+        dest="image_bn_adapt",
+        action="store_true",
+        default=None,
+        help="re-estimate a pretrained image body's BatchNorm statistics on the training images",
+    )
+    parser.add_argument(
+        "--init-from",
+        dest="init_from",
+        help="warm start: load every tensor of this checkpoint whose name and shape the model has",
     )
     parser.add_argument(
         "--threads",

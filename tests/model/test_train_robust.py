@@ -141,3 +141,35 @@ def test_interrupted_run_resumes_mid_epoch_to_the_same_weights(tiny_town, tmp_pa
     a = torch.load(whole, weights_only=True)["state_dict"]
     b = torch.load(cut, weights_only=True)["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_warm_start_loads_what_matches_and_names_the_rest(tmp_path):
+    from model.checkpoint import init_checkpoint
+    from model.train import warm_start
+
+    source = tmp_path / "pp.pt"
+    init_checkpoint(source, "prfusion++", TINY, seed=4)
+    gated = {
+        **TINY,
+        "camera_block": True,
+        "block_gate": True,
+        "block_weights": {"f_gfm": 1, "2d": 1, "3d": 1},
+    }
+    torch.manual_seed(9)
+    net = PlaceNet(load_config("prfusion++", gated))
+    report = warm_start(net, str(source))
+    stored = torch.load(source, map_location="cpu", weights_only=False)["state_dict"]
+    own = net.state_dict()
+    assert report["loaded"] and all(torch.equal(own[k], stored[k]) for k in report["loaded"])
+    assert {k.split(".")[0] for k in report["fresh"]} == {"block_gate", "fc_cam", "gem_cam"}
+
+
+def test_image_bn_adapt_puts_the_pretrained_bodys_batchnorm_in_training_mode():
+    from model.train import set_train_mode
+
+    net = PlaceNet(load_config("prfusion++-robust", TINY))
+    norms = [m for m in net.image_backbone.body.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    set_train_mode(net, _settings())
+    assert not any(m.training for m in norms)
+    set_train_mode(net, _settings(image_bn_adapt=True))
+    assert all(m.training for m in norms) and net.training

@@ -1,0 +1,122 @@
+"""The camera-only block and the sensor-quality block gate (model/gate.py: camera_block, block_gate)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model.augment import darken_image
+from model.batch import collate
+from model.checkpoint import build_model
+from model.config import load_config
+from model.embedder import Embedder
+from model.gate import quality_features
+from model.network import block_columns, descriptor_dim
+from model.preprocess import prepare_frame
+from sensordata.degrade import limit_range, occlude_sector
+from tests.helpers.model import TINY
+
+GATED = {
+    **TINY,
+    "camera_block": True,
+    "block_gate": True,
+    "missing_sensor_path": True,
+    "block_weights": {"f_gfm": 0.5, "2d": 1.0, "3d": 1.0, "cam": 1.0},
+}
+
+
+def _embedder(overrides: dict = GATED) -> Embedder:
+    torch.manual_seed(0)
+    config = load_config("prfusion++", overrides)
+    return Embedder(build_model(config), config, "test")
+
+
+def test_camera_block_is_a_fourth_block():
+    config = load_config("prfusion++", GATED)
+    assert config.descriptor_blocks == ("f_gfm", "2d", "3d", "cam")
+    assert descriptor_dim(config) == 4 * config.channels
+
+
+@pytest.mark.parametrize(
+    ("variant", "overrides", "message"),
+    [
+        ("prfusion++", {"block_gate": True}, "needs block_weights"),
+        ("late-fusion", {"camera_block": True}, "fusion head"),
+        ("image-gem", {"block_gate": True, "block_weights": {"2d": 1.0}}, "fusion head"),
+    ],
+)
+def test_gate_and_camera_block_configs_are_checked(variant, overrides, message):
+    with pytest.raises(ValueError, match=message):
+        load_config(variant, overrides)
+
+
+def _batch(frames, calib, cfg, **drop):
+    prepared = [
+        prepare_frame(None if drop.get("camera") else img, None if drop.get("lidar") else pts, calib, cfg)
+        for img, pts in frames
+    ]
+    return collate(prepared)
+
+
+def test_an_untrained_gate_keeps_every_block_and_drops_a_missing_sensors(frames, calib):
+    model = _embedder().model
+    cfg = model.preprocess_config
+    assert model.block_gate is not None
+    with torch.no_grad():
+        full = model.block_gate(_batch(frames, calib, cfg))
+        no_lidar = model.block_gate(_batch(frames, calib, cfg, lidar=True))
+        no_camera = model.block_gate(_batch(frames, calib, cfg, camera=True))
+    blocks = list(model.config.descriptor_blocks)
+    assert torch.all(full == 1.0)
+    assert torch.all(no_lidar[:, blocks.index("3d")] == 0) and torch.all(
+        no_lidar[:, blocks.index("cam")] == 1
+    )
+    assert torch.all(no_camera[:, blocks.index("cam")] == 0) and torch.all(
+        no_camera[:, blocks.index("3d")] == 1
+    )
+
+
+def test_quality_features_see_what_a_degraded_sensor_lost(frames, calib):
+    """A short-range scan reaches less far, an occluded one covers less azimuth, a dark image is darker."""
+    cfg = load_config("prfusion++", GATED).preprocess
+    image, points = frames[0]
+    variants = [
+        (image, points),
+        (image, limit_range(points, 12.0)),
+        (image, occlude_sector(points, 180.0, 0.0)),
+        (darken_image(image, np.random.default_rng(0)), points),
+    ]
+    feats = quality_features(_batch(variants, calib, cfg), cfg.max_range_m, cfg.max_tokens_3d)
+    full, short, occluded, dark = feats
+    max_range, covered, brightness = 2, 3, 5
+    assert short[max_range] < full[max_range] and short[0] < full[0]
+    assert occluded[covered] < full[covered]
+    assert dark[brightness] < full[brightness]
+    assert torch.all(feats[:, 8:] == 1)  # both sensors present
+
+
+def test_gated_descriptors_do_not_depend_on_the_batch(frames, calib):
+    emb = _embedder()
+    images, points = [f[0] for f in frames], [f[1] for f in frames]
+    together = emb.embed(images, points, [calib] * 3)
+    alone = np.concatenate([emb.embed([i], [p], [calib]) for i, p in zip(images, points, strict=True)])
+    assert np.allclose(together, alone, atol=1e-5)
+    assert np.allclose(np.linalg.norm(together, axis=1), 1.0, atol=1e-5)
+
+
+def test_a_camera_only_query_has_no_lidar_block(frames, calib):
+    emb = _embedder()
+    images = [f[0] for f in frames]
+    camera_only = emb.embed(images, [None] * 3, [calib] * 3)
+    cols = block_columns(emb.config)
+    assert np.all(camera_only[:, cols["3d"]] == 0)
+    assert np.all(np.linalg.norm(camera_only[:, cols["cam"]], axis=1) > 0.1)
+    assert emb.sensors_used(True, False) == ("camera",)
+
+
+def test_darken_image_darkens_and_stays_uint8(frames):
+    image = frames[0][0]
+    dark = darken_image(image, np.random.default_rng(3))
+    assert dark.dtype == np.uint8 and dark.shape == image.shape
+    assert dark.mean() < 0.8 * image.mean()
