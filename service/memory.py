@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import ctypes
 import ctypes.util
+import gc
 import os
 import time
 
@@ -44,6 +45,19 @@ def limit_arenas(arenas: int = 2) -> bool:
 def trim() -> bool:
     """Return free heap memory to the OS; True when some was returned."""
     return bool(_LIBC is not None and _LIBC.malloc_trim(0))
+
+
+def freeze_heap() -> int:
+    """Collect once, then move every object alive now to the collector's permanent generation.
+
+    Called when a process has loaded what it keeps for its life (torch, the app, the model, the store):
+    a full (generation 2) collection otherwise traverses those millions of objects, hundreds of
+    milliseconds during which the event loop answers nothing, not even ``/healthz``
+    (docs/RELIABILITY.md). Returns the number of objects frozen.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 class TrimAfterLargeRequests:

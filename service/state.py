@@ -24,6 +24,7 @@ from sensordata.rigs import read_calibration
 from service.auth import KeyRing
 from service.decode import Limits
 from service.inference import InferenceQueue
+from service.memory import freeze_heap
 from service.metrics import ServiceMetrics
 from service.problems import Problem
 from service.settings import Settings
@@ -164,6 +165,8 @@ class ServiceState:
                     log.exception("startup hook failed; serving without it", extra={"event": "hook_failed"})
             places = self.store_pool.submit(store.count).result()
             self.metrics.places.set(places)
+            frozen = freeze_heap()
+            log.debug("froze %d long-lived objects out of the collector's full passes", frozen)
         except Exception as err:  # stays not-ready (503); admins see why in /v1/info, or the process ends
             reason = " ".join(f"{type(err).__name__}: {err}".split())  # one line
             self.load_error = f"{stage}: {reason}"

@@ -77,6 +77,7 @@ def _serve(
     try:
         from index.threads import configure_threads
         from model.embedder import Embedder
+        from service.memory import freeze_heap
 
         configure_threads(torch_threads=torch_threads)
         embedder = Embedder.load(checkpoint, device=device, precision=precision)
@@ -84,6 +85,7 @@ def _serve(
         conn.send(("error", f"{type(err).__name__}: {err}"))
         return
     _warm_up(embedder)
+    freeze_heap()
     conn.send(("ready", {"checkpoint_sha256": embedder.checkpoint_sha256}))
     while True:
         try:

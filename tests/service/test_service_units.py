@@ -299,3 +299,19 @@ def test_json_log_lines_carry_the_request_id():
     finally:
         request_id_var.reset(token)
     assert line["request_id"] == "req-12345678" and line["status"] == 201 and line["level"] == "info"
+
+
+def test_freeze_heap_takes_what_is_alive_out_of_full_collections():
+    """What a loaded process keeps for its life is frozen, so a full collection does not walk it (a
+    gen-2 pass over a loaded server's heap held its event loop for 180-360 ms: docs/RELIABILITY.md)."""
+    import gc
+
+    from service.memory import freeze_heap
+
+    kept = [{"i": i} for i in range(10_000)]
+    try:
+        frozen = freeze_heap()
+        assert frozen >= len(kept) and gc.get_freeze_count() == frozen
+        assert not any(gc.is_tracked(k) and k in gc.get_objects(generation=2) for k in kept[:3])
+    finally:
+        gc.unfreeze()
