@@ -226,9 +226,18 @@ class TrainingConfig(_Section):
     # True: a pretrained image body's BatchNorm statistics are re-estimated on the training images (its
     # running means move at BN_MOMENTUM); False keeps ImageNet's.
     image_bn_adapt: bool = False
-    # A checkpoint whose weights start the run wherever a parameter of the same name and shape exists
-    # (warm start); the rest keeps its initialisation. Recorded with the list of what was loaded.
-    init_from: str | None = None
+    # Warm start: checkpoints whose tensors start the run wherever the model has a tensor of the same name
+    # and shape, later entries over earlier ones; the rest keeps its initialisation. An entry
+    # "PATH|src.=dst.,..." takes only the tensors under those name prefixes, renamed (e.g. an image-gem's
+    # "image_backbone.=image_backbone.,gem_2d.=gem_cam."). Recorded with what stayed fresh.
+    init_from: tuple[str, ...] = ()
+    # Learning rate of the block gate (config block_gate) as a fraction of "lr": a tiny MLP from zero whose
+    # signal (which block to trust for a degraded frame) is weak within a batch.
+    gate_lr_scale: float = 1.0
+    # Weight of the block gate's own loss (model/train.py gate_loss): each block's multiplier is pulled
+    # towards how well that block alone separates the frame's hardest positive from its hardest negative,
+    # relative to the frame's other blocks. 0: the gate learns only through the triplet loss.
+    gate_loss_weight: float = 0.0
     seed: int = 0
     # Datasets given by path (any layout `open_dataset` reads) instead of the SynthTown seeds.
     train_data: tuple[str, ...] = ()

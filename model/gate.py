@@ -22,11 +22,12 @@ from model.batch import Batch, presence
 
 AZIMUTH_SECTORS = 16
 FAR_M = 20.0  # tokens beyond this horizontal range count as "far" coverage
-QUALITY_FEATURES = 10
+QUALITY_FEATURES = 12
+FLAT_GRADIENT = 0.02  # a pixel whose grey-level steps are all below this (of [-1, 1]-ish input) is flat
 
 
 def quality_features(batch: Batch, max_range_m: float, max_tokens: int) -> torch.Tensor:
-    """B×10 statistics of each frame's sensor data, each roughly in [0, 1] or [-1, 1]."""
+    """B×12 statistics of each frame's sensor data, each roughly in [0, 1] or [-1, 1]."""
     has_image, has_points = presence(batch)
     mask = (batch.token_mask & has_points[:, None]).to(batch.token_xyz.dtype)
     count = mask.sum(dim=1)
@@ -45,9 +46,13 @@ def quality_features(batch: Batch, max_range_m: float, max_tokens: int) -> torch
     grey = images.mean(dim=1)
     brightness = grey.mean(dim=(1, 2))
     contrast = grey.flatten(1).std(dim=1)
-    sharpness = (grey[:, :, 1:] - grey[:, :, :-1]).abs().mean(dim=(1, 2)) + (
-        grey[:, 1:, :] - grey[:, :-1, :]
-    ).abs().mean(dim=(1, 2))
+    step_x = (grey[:, :, 1:] - grey[:, :, :-1]).abs()[:, :-1, :]
+    step_y = (grey[:, 1:, :] - grey[:, :-1, :]).abs()[:, :, :-1]
+    sharpness = step_x.mean(dim=(1, 2)) + step_y.mean(dim=(1, 2))
+    # Blur, a blotch on the lens and heavy JPEG blocking all leave large areas without detail.
+    flat = ((step_x < FLAT_GRADIENT) & (step_y < FLAT_GRADIENT)).to(images.dtype).mean(dim=(1, 2))
+    # 8x8-aligned steps against all steps: JPEG's block edges.
+    blocky = step_x[:, :, 7::8].mean(dim=(1, 2)) / (step_x.mean(dim=(1, 2)) + 1e-6)
     image_ok = has_image.to(images.dtype)
     return torch.stack(
         [
@@ -59,6 +64,8 @@ def quality_features(batch: Batch, max_range_m: float, max_tokens: int) -> torch
             brightness * image_ok,
             contrast * image_ok,
             sharpness * image_ok,
+            flat * image_ok,
+            (blocky - 1.0).clamp(-1.0, 3.0) * image_ok,
             image_ok,
             has_points.to(images.dtype),
         ],

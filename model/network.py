@@ -64,6 +64,8 @@ class PlaceNet(nn.Module):
             # The camera's own block: the image features pooled before fusion mixes the LiDAR into them.
             self.gem_cam = GeM()
             self.fc_cam = nn.Linear(c, c)
+            nn.init.eye_(self.fc_cam.weight)  # starts as the plain GeM pool, as an image-gem's descriptor
+            nn.init.zeros_(self.fc_cam.bias)
         if config.block_gate:
             pre = self.preprocess_config
             self.block_gate = BlockGate(config.descriptor_blocks, pre.max_range_m, pre.max_tokens_3d)

@@ -32,7 +32,7 @@ from model.config import ModelConfig, TrainingConfig, load_config
 from model.data import REPO_ROOT, PairSampler, TownFrames, ensure_town
 from model.efficientnet import PretrainedImageBackbone
 from model.embedder import Embedder
-from model.losses import batch_hard_triplet_loss
+from model.losses import batch_hard_triplet_loss, pairwise_distances
 from model.network import PlaceNet, block_columns
 from model.preprocess import PreprocessConfig, prepare_frame
 from model.recall import recall_at_n
@@ -60,7 +60,8 @@ CLI_SETTINGS = (
     "checkpoint_every",
     "night_augment",
     "image_bn_adapt",
-    "init_from",
+    "gate_lr_scale",
+    "gate_loss_weight",
 )
 
 
@@ -91,6 +92,8 @@ def training_settings(config: ModelConfig, args: argparse.Namespace) -> Training
         changes["train_data"] = tuple(str(path) for path in args.train_data)
     if getattr(args, "val_data", None):
         changes["val_data"] = str(args.val_data)
+    if getattr(args, "init_from", None):
+        changes["init_from"] = tuple(args.init_from)
     if getattr(args, "train_seeds", None):
         changes["train_seeds"] = tuple(int(s) for s in args.train_seeds.split(","))
     settings = dataclasses.replace(config.training, **changes)
@@ -166,6 +169,39 @@ def block_losses(
     return s.block_loss_weight * total
 
 
+GATE_TARGET_TEMPERATURE = 0.05  # margin difference (unit-block distance) that moves a target by e^1
+
+
+def gate_loss(model: PlaceNet, batch, descriptors: torch.Tensor, xy: torch.Tensor, s: TrainingConfig):
+    """The block gate's own target, per anchor and block: sigmoid((m_b - mean_b m) / T), where m_b is how far
+    block b alone puts the anchor's hardest negative beyond its hardest positive. A block that separates this
+    frame's places better than its other blocks is pulled towards 2 (the gate's top), a worse one towards 0;
+    blocks alike stay at 1. Binary cross-entropy against gate / 2; the descriptors are detached, so only the
+    gate learns from it. Why: the triplet loss alone hardly taught the gate to tell a degraded frame from a
+    clean one (docs/experiments/2026-12-15-issue-20-gate.md)."""
+    gate = model.block_gate(batch)
+    columns = block_columns(model.config)
+    place = torch.cdist(xy.double(), xy.double())
+    eye = torch.eye(len(xy), dtype=torch.bool)
+    pos_mask, neg_mask = (place <= s.positive_m) & ~eye, place > s.negative_m
+    valid = pos_mask.any(dim=1) & neg_mask.any(dim=1)
+    margins = []
+    for name in model.config.descriptor_blocks:
+        block = torch.nn.functional.normalize(descriptors[:, columns[name]].detach(), dim=1)
+        dist = pairwise_distances(block)
+        hardest_pos = dist.masked_fill(~pos_mask, float("-inf")).amax(dim=1)
+        hardest_neg = dist.masked_fill(~neg_mask, float("inf")).amin(dim=1)
+        margins.append(torch.where(valid, hardest_neg - hardest_pos, torch.zeros_like(hardest_pos)))
+    margin = torch.stack(margins, dim=1)
+    present = gate.detach() > 0  # a block dropped for an absent sensor has no target
+    mean = (margin * present).sum(dim=1, keepdim=True) / present.sum(dim=1, keepdim=True).clamp(min=1)
+    target = torch.sigmoid((margin - mean) / GATE_TARGET_TEMPERATURE)
+    keep = valid[:, None] & present
+    if not bool(keep.any()):
+        return gate.sum() * 0.0
+    return torch.nn.functional.binary_cross_entropy(gate[keep] / 2, target[keep])
+
+
 def load_town(seed: int, frames: int) -> TownFrames:
     return TownFrames.load(open_dataset(ensure_town(seed, frames)))
 
@@ -193,6 +229,8 @@ def parameter_groups(model: PlaceNet, settings: TrainingConfig) -> list[dict]:
     image_backbone = getattr(model, "image_backbone", None)
     if settings.image_lr_scale != 1.0 and isinstance(image_backbone, PretrainedImageBackbone):
         scaled.append((list(image_backbone.body.parameters()), settings.image_lr_scale))
+    if settings.gate_lr_scale != 1.0 and model.block_gate is not None:
+        scaled.append((list(model.block_gate.parameters()), settings.gate_lr_scale))
     if not scaled:
         return [{"params": list(model.parameters())}]
     scaled_ids = {id(p) for params, _ in scaled for p in params}
@@ -200,16 +238,35 @@ def parameter_groups(model: PlaceNet, settings: TrainingConfig) -> list[dict]:
     return [{"params": rest}] + [{"params": params, "lr": settings.lr * scale} for params, scale in scaled]
 
 
-def warm_start(model: PlaceNet, checkpoint: str) -> dict[str, list[str]]:
-    """Load every tensor of ``checkpoint`` whose name and shape ``model`` has; the names loaded, and the
-    model's tensors left at their initialisation."""
-    stored = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    stored = stored.get("state_dict", stored)
+def _warm_source(entry: str) -> tuple[str, dict[str, str] | None]:
+    """``"PATH"`` or ``"PATH|src.=dst.,..."``: the checkpoint and its prefix renames (None: every tensor)."""
+    path, _, renames = entry.partition("|")
+    if not renames:
+        return path, None
+    return path, dict(rule.split("=", 1) for rule in renames.split(","))
+
+
+def warm_start(model: PlaceNet, entries: tuple[str, ...]) -> dict[str, list[str]]:
+    """Load the tensors of ``entries`` (``TrainingConfig.init_from``) that fit ``model``; the names loaded,
+    and the model's tensors left at their initialisation."""
     own = model.state_dict()
-    loaded = {k: v for k, v in stored.items() if k in own and own[k].shape == v.shape}
+    loaded: dict[str, torch.Tensor] = {}
+    for entry in entries:
+        path, renames = _warm_source(entry)
+        stored = torch.load(path, map_location="cpu", weights_only=False)
+        stored = stored.get("state_dict", stored)
+        for name, tensor in stored.items():
+            target = name
+            if renames is not None:
+                prefix = next((p for p in renames if name.startswith(p)), None)
+                if prefix is None:
+                    continue
+                target = renames[prefix] + name[len(prefix) :]
+            if target in own and own[target].shape == tensor.shape:
+                loaded[target] = tensor
     model.load_state_dict(loaded, strict=False)
     fresh = sorted(k for k in own if k not in loaded)
-    log.info("warm start from %s: %d tensors loaded, %d fresh %s", checkpoint, len(loaded), len(fresh), fresh)
+    log.info("warm start from %s: %d tensors loaded, %d fresh %s", entries, len(loaded), len(fresh), fresh)
     return {"loaded": sorted(loaded), "fresh": fresh}
 
 
@@ -311,6 +368,8 @@ def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool
             )
             present = [batch.has_points if name == "3d" else batch.has_image for name in modality_names]
             loss = stats.loss + block_losses(descriptors, xy, modality_blocks, settings, present)
+            if settings.gate_loss_weight and model.block_gate is not None:
+                loss = loss + settings.gate_loss_weight * gate_loss(model, batch, descriptors, xy, settings)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -361,7 +420,7 @@ def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool
             "torch_threads": torch.get_num_threads(),
         }
         if warm is not None:
-            meta["warm_start"] = {"checkpoint": settings.init_from, "fresh": warm["fresh"]}
+            meta["warm_start"] = {"checkpoints": list(settings.init_from), "fresh": warm["fresh"]}
         sha = save_checkpoint(out, model, trained_config, meta)
         save_state(epoch, wall, None)
         sidecar = {
@@ -459,7 +518,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--init-from",
         dest="init_from",
-        help="warm start: load every tensor of this checkpoint whose name and shape the model has",
+        nargs="+",
+        help="warm start: load the tensors of these checkpoints whose name and shape the model has (later "
+        "over earlier; PATH|src.=dst.,... takes only those prefixes, renamed)",
+    )
+    parser.add_argument(
+        "--gate-loss-weight",
+        dest="gate_loss_weight",
+        type=float,
+        help="weight of the block gate's own loss (default 0: the gate learns through the triplet loss only)",
+    )
+    parser.add_argument(
+        "--gate-lr-scale",
+        dest="gate_lr_scale",
+        type=float,
+        help="learning rate of the block gate as a fraction of the others' (default 1)",
     )
     parser.add_argument(
         "--threads",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -14,7 +15,7 @@ from model.embedder import Embedder
 from model.gate import quality_features
 from model.network import block_columns, descriptor_dim
 from model.preprocess import prepare_frame
-from sensordata.degrade import limit_range, occlude_sector
+from sensordata.degrade import jpeg_recompress, limit_range, motion_blur, occlude_region, occlude_sector
 from tests.helpers.model import TINY
 
 GATED = {
@@ -86,14 +87,31 @@ def test_quality_features_see_what_a_degraded_sensor_lost(frames, calib):
         (image, limit_range(points, 12.0)),
         (image, occlude_sector(points, 180.0, 0.0)),
         (darken_image(image, np.random.default_rng(0)), points),
+        (motion_blur(image, 15), points),
     ]
     feats = quality_features(_batch(variants, calib, cfg), cfg.max_range_m, cfg.max_tokens_3d)
-    full, short, occluded, dark = feats
-    max_range, covered, brightness = 2, 3, 5
+    full, short, occluded, dark, blurred = feats
+    max_range, covered, brightness, sharpness = 2, 3, 5, 7
     assert short[max_range] < full[max_range] and short[0] < full[0]
     assert occluded[covered] < full[covered]
     assert dark[brightness] < full[brightness]
-    assert torch.all(feats[:, 8:] == 1)  # both sensors present
+    assert blurred[sharpness] < full[sharpness]
+
+
+def test_quality_features_see_a_blotch_and_jpeg_blocks(frames, calib):
+    """On a detailed image, a lens blotch leaves flat pixels and heavy JPEG 8x8 block edges."""
+    cfg = load_config("prfusion++", GATED).preprocess
+    points = frames[0][1]
+    rng = np.random.default_rng(1)
+    detailed = cv2.GaussianBlur(rng.integers(0, 255, size=(240, 320, 3), dtype=np.uint8), (3, 3), 0)
+    variants = [detailed, occlude_region(detailed, 0.4, rng), jpeg_recompress(detailed, 5)]
+    feats = quality_features(
+        _batch([(v, points) for v in variants], calib, cfg), cfg.max_range_m, cfg.max_tokens_3d
+    )
+    flat, blocky = 8, 9
+    assert feats[1, flat] > feats[0, flat] + 0.2
+    assert feats[2, blocky] > feats[0, blocky] + 0.2
+    assert torch.all(feats[:, 10:] == 1)  # both sensors present
 
 
 def test_gated_descriptors_do_not_depend_on_the_batch(frames, calib):
@@ -120,3 +138,33 @@ def test_darken_image_darkens_and_stays_uint8(frames):
     dark = darken_image(image, np.random.default_rng(3))
     assert dark.dtype == np.uint8 and dark.shape == image.shape
     assert dark.mean() < 0.8 * image.mean()
+
+
+def test_gate_loss_pulls_the_gate_towards_the_block_that_separates_places(calib):
+    """Block "cam" puts each frame's positive at 0 and its negatives far; block "3d" is noise: one step on the
+    gate's own loss raises cam's multiplier above 3d's."""
+    from model.config import TrainingConfig
+    from model.train import gate_loss
+    from tests.helpers.frames import synthetic_frame
+
+    model = _embedder().model
+    cfg = model.preprocess_config
+    frames = [synthetic_frame(s) for s in range(4)]
+    batch = _batch(frames, calib, cfg)
+    xy = torch.tensor([[0.0, 0.0], [1.0, 0.0], [200.0, 0.0], [201.0, 0.0]])
+    cols = block_columns(model.config)
+    c = model.config.channels
+    descriptors = torch.randn(4, 4 * c, generator=torch.Generator().manual_seed(0))
+    place = torch.zeros(4, c)
+    place[:2, 0] = 1.0
+    place[2:, 1] = 1.0
+    descriptors[:, cols["cam"]] = place
+    optimizer = torch.optim.SGD(model.block_gate.parameters(), lr=1.0)
+    blocks = list(model.config.descriptor_blocks)
+    loss = gate_loss(model, batch, descriptors, xy, TrainingConfig())
+    assert loss.item() > 0
+    loss.backward()
+    optimizer.step()
+    with torch.no_grad():
+        gate = model.block_gate(batch)
+    assert torch.all(gate[:, blocks.index("cam")] > gate[:, blocks.index("3d")])

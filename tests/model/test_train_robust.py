@@ -157,11 +157,21 @@ def test_warm_start_loads_what_matches_and_names_the_rest(tmp_path):
     }
     torch.manual_seed(9)
     net = PlaceNet(load_config("prfusion++", gated))
-    report = warm_start(net, str(source))
+    report = warm_start(net, (str(source),))
     stored = torch.load(source, map_location="cpu", weights_only=False)["state_dict"]
     own = net.state_dict()
     assert report["loaded"] and all(torch.equal(own[k], stored[k]) for k in report["loaded"])
     assert {k.split(".")[0] for k in report["fresh"]} == {"block_gate", "fc_cam", "gem_cam"}
+    # A prefix rename: an image-only checkpoint's pool starts the camera block, and nothing else is taken.
+    gem = tmp_path / "gem.pt"
+    init_checkpoint(gem, "image-gem", TINY, seed=5)
+    renamed = warm_start(net, (str(source), f"{gem}|image_backbone.=image_backbone.,gem_2d.=gem_cam."))
+    gem_state = torch.load(gem, map_location="cpu", weights_only=False)["state_dict"]
+    own = net.state_dict()
+    assert torch.equal(own["gem_cam.p"], gem_state["gem_2d.p"])
+    assert all(torch.equal(own[k], v) for k, v in gem_state.items() if k.startswith("image_backbone."))
+    assert torch.equal(own["gem_2d.p"], stored["gem_2d.p"])
+    assert "gem_cam.p" in renamed["loaded"]
 
 
 def test_image_bn_adapt_puts_the_pretrained_bodys_batchnorm_in_training_mode():
