@@ -238,6 +238,9 @@ class TrainingConfig(_Section):
     # towards how well that block alone separates the frame's hardest positive from its hardest negative,
     # relative to the frame's other blocks. 0: the gate learns only through the triplet loss.
     gate_loss_weight: float = 0.0
+    # What that loss pulls the gate towards: "margin" (above) or "faults": the sensor faults this batch's
+    # augmentation put into each frame (a degraded or removed LiDAR / camera); FAULT_TARGETS, model/train.py.
+    gate_target: Literal["margin", "faults"] = "margin"
     seed: int = 0
     # Datasets given by path (any layout `open_dataset` reads) instead of the SynthTown seeds.
     train_data: tuple[str, ...] = ()

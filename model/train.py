@@ -62,6 +62,7 @@ CLI_SETTINGS = (
     "image_bn_adapt",
     "gate_lr_scale",
     "gate_loss_weight",
+    "gate_target",
 )
 
 
@@ -104,21 +105,22 @@ def training_settings(config: ModelConfig, args: argparse.Namespace) -> Training
 def make_batch(
     town: TownFrames, idx: np.ndarray, pre: PreprocessConfig, calibrated: bool, s: TrainingConfig, rng
 ):
-    """One augmented training batch. Modality dropout and degradations draw from ``rng`` only when their
-    setting is on, so a run without them samples exactly as before they existed."""
-    frames = []
+    """One augmented training batch, its positions and B×2 sensor-fault labels (LiDAR, camera: degraded or
+    removed). Modality dropout and degradations draw from ``rng`` only when their setting is on, so a run
+    without them samples exactly as before they existed."""
+    frames, faults = [], []
     for i in idx:
         calib = town.calib if calibrated and rng.random() >= s.calib_dropout else None
         image, points = town.images[i], town.points[i]
-        drop_camera = drop_lidar = False
+        drop_camera = drop_lidar = lidar_degraded = camera_degraded = False
         if s.modality_dropout > 0 and rng.random() < s.modality_dropout:
             drop_camera = bool(rng.random() < 0.5)
             drop_lidar = not drop_camera
         elif s.sensor_degradation > 0 and rng.random() < s.sensor_degradation:
             if rng.random() < 0.5:
-                points = degrade_points(points, rng)
+                points, lidar_degraded = degrade_points(points, rng), True
             else:
-                image = degrade_image(image, rng)
+                image, camera_degraded = degrade_image(image, rng), True
         if s.night_augment > 0 and not drop_camera and rng.random() < s.night_augment:
             image = darken_image(image, rng)
         points, calib = augment_points(points, calib, rng)
@@ -127,7 +129,8 @@ def make_batch(
                 None if drop_camera else augment_image(image, rng), None if drop_lidar else points, calib, pre
             )
         )
-    return collate(frames), torch.from_numpy(town.xy[idx])
+        faults.append((drop_lidar or lidar_degraded, drop_camera or camera_degraded))
+    return collate(frames), torch.from_numpy(town.xy[idx]), torch.tensor(faults, dtype=torch.bool)
 
 
 def town_recall(model: PlaceNet, town: TownFrames, calibrated: bool) -> dict:
@@ -172,7 +175,37 @@ def block_losses(
 GATE_TARGET_TEMPERATURE = 0.05  # margin difference (unit-block distance) that moves a target by e^1
 
 
-def gate_loss(model: PlaceNet, batch, descriptors: torch.Tensor, xy: torch.Tensor, s: TrainingConfig):
+# Gate targets (gate units, 0..2) of `gate_target: faults` for a frame with one faulty sensor: a block
+# built from the faulty sensor alone, from both sensors, and from the other sensor alone. A clean frame: 1.
+FAULT_TARGETS = (0.2, 0.5, 1.8)
+
+
+def fault_targets(blocks: tuple[str, ...], faults: torch.Tensor) -> torch.Tensor:
+    """B×blocks gate targets from the sensor-fault labels (LiDAR, camera) of ``make_batch``."""
+    needs = {"3d": (True, False), "cam": (False, True)}  # (LiDAR, camera); the fused blocks need both
+    target = torch.ones(faults.shape[0], len(blocks))
+    for b, name in enumerate(blocks):
+        lidar, camera = needs.get(name, (True, True))
+        for faulty, other, uses_faulty, uses_other in (
+            (faults[:, 0], faults[:, 1], lidar, camera),
+            (faults[:, 1], faults[:, 0], camera, lidar),
+        ):
+            only_one = faulty & ~other
+            value = (
+                FAULT_TARGETS[0] if not uses_other else FAULT_TARGETS[1] if uses_faulty else FAULT_TARGETS[2]
+            )
+            target[only_one, b] = value
+    return target
+
+
+def gate_loss(
+    model: PlaceNet,
+    batch,
+    descriptors: torch.Tensor,
+    xy: torch.Tensor,
+    s: TrainingConfig,
+    faults: torch.Tensor | None = None,
+):
     """The block gate's own target, per anchor and block: sigmoid((m_b - mean_b m) / T), where m_b is how far
     block b alone puts the anchor's hardest negative beyond its hardest positive. A block that separates this
     frame's places better than its other blocks is pulled towards 2 (the gate's top), a worse one towards 0;
@@ -180,6 +213,10 @@ def gate_loss(model: PlaceNet, batch, descriptors: torch.Tensor, xy: torch.Tenso
     gate learns from it. Why: the triplet loss alone hardly taught the gate to tell a degraded frame from a
     clean one (docs/experiments/2026-12-15-issue-20-gate.md)."""
     gate = model.block_gate(batch)
+    present = gate.detach() > 0  # a block dropped for an absent sensor has no target
+    if s.gate_target == "faults" and faults is not None:
+        target = fault_targets(model.config.descriptor_blocks, faults)
+        return torch.nn.functional.binary_cross_entropy(gate[present] / 2, target[present] / 2)
     columns = block_columns(model.config)
     place = torch.cdist(xy.double(), xy.double())
     eye = torch.eye(len(xy), dtype=torch.bool)
@@ -193,7 +230,6 @@ def gate_loss(model: PlaceNet, batch, descriptors: torch.Tensor, xy: torch.Tenso
         hardest_neg = dist.masked_fill(~neg_mask, float("inf")).amin(dim=1)
         margins.append(torch.where(valid, hardest_neg - hardest_pos, torch.zeros_like(hardest_pos)))
     margin = torch.stack(margins, dim=1)
-    present = gate.detach() > 0  # a block dropped for an absent sensor has no target
     mean = (margin * present).sum(dim=1, keepdim=True) / present.sum(dim=1, keepdim=True).clamp(min=1)
     target = torch.sigmoid((margin - mean) / GATE_TARGET_TEMPERATURE)
     keep = valid[:, None] & present
@@ -359,7 +395,7 @@ def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool
         bar = tqdm(steps, desc=f"{config.variant} epoch {epoch + 1}", initial=first_step)
         for step in bar:
             t = int(rng.integers(len(towns)))
-            batch, xy = make_batch(
+            batch, xy, faults = make_batch(
                 towns[t], epoch_samplers[t].sample(settings.pairs, rng), pre, calibrated, settings, rng
             )
             descriptors = model(batch)
@@ -369,7 +405,8 @@ def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool
             present = [batch.has_points if name == "3d" else batch.has_image for name in modality_names]
             loss = stats.loss + block_losses(descriptors, xy, modality_blocks, settings, present)
             if settings.gate_loss_weight and model.block_gate is not None:
-                loss = loss + settings.gate_loss_weight * gate_loss(model, batch, descriptors, xy, settings)
+                gate_terms = gate_loss(model, batch, descriptors, xy, settings, faults)
+                loss = loss + settings.gate_loss_weight * gate_terms
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
@@ -527,6 +564,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         dest="gate_loss_weight",
         type=float,
         help="weight of the block gate's own loss (default 0: the gate learns through the triplet loss only)",
+    )
+    parser.add_argument(
+        "--gate-target",
+        dest="gate_target",
+        choices=["margin", "faults"],
+        help="what the gate's own loss pulls it towards: each block's margin on the batch, or the sensor "
+        "faults the augmentation put into the frame",
     )
     parser.add_argument(
         "--gate-lr-scale",

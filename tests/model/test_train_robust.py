@@ -69,12 +69,27 @@ def test_modality_dropout_removes_one_sensor_per_dropped_frame(tiny_town):
     pre = PlaceNet(config).preprocess_config
     idx = np.arange(len(tiny_town))
     settings = _settings(modality_dropout=0.6)
-    batch, _ = make_batch(tiny_town, idx, pre, True, settings, np.random.default_rng(0))
+    batch, _, faults = make_batch(tiny_town, idx, pre, True, settings, np.random.default_rng(0))
     missing = ~batch.has_image | ~batch.has_points
     assert missing.any() and not missing.all()
     assert not (~batch.has_image & ~batch.has_points).any()
     assert not batch.has_calib[missing].any()
     assert torch.count_nonzero(batch.images[~batch.has_image]) == 0
+    assert torch.all(faults[~batch.has_points, 0]) and torch.all(faults[~batch.has_image, 1])
+
+
+def test_fault_targets_trust_the_blocks_of_the_sound_sensor():
+    from model.train import fault_targets
+
+    faults = torch.tensor([[True, False], [False, True], [False, False], [True, True]])
+    target = fault_targets(("f_gfm", "2d", "3d", "cam"), faults)
+    want = [
+        [0.5, 0.5, 0.2, 1.8],  # LiDAR faulty: its own block down, the camera's up, the fused ones halfway
+        [0.5, 0.5, 1.8, 0.2],
+        [1.0, 1.0, 1.0, 1.0],
+        [1.0, 1.0, 1.0, 1.0],  # both faulty: nothing to prefer
+    ]
+    assert torch.allclose(target, torch.tensor(want))
 
 
 def test_without_dropout_and_degradation_batches_sample_as_before(tiny_town):
