@@ -404,11 +404,15 @@ def train(config: ModelConfig, out: Path, settings: TrainingConfig, resume: bool
             )
             present = [batch.has_points if name == "3d" else batch.has_image for name in modality_names]
             loss = stats.loss + block_losses(descriptors, xy, modality_blocks, settings, present)
-            if settings.gate_loss_weight and model.block_gate is not None:
-                gate_terms = gate_loss(model, batch, descriptors, xy, settings, faults)
-                loss = loss + settings.gate_loss_weight * gate_terms
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if settings.gate_loss_weight and model.block_gate is not None:
+                # With its own loss the gate learns from that alone: through the triplet loss it drifted to
+                # one global re-weighting that the weaker per-frame signal could not undo.
+                for parameter in model.block_gate.parameters():
+                    parameter.grad = None
+                gate_terms = gate_loss(model, batch, descriptors.detach(), xy, settings, faults)
+                (settings.gate_loss_weight * gate_terms).backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             optimizer.step()
             schedule.step()
