@@ -147,8 +147,17 @@ def score(
     block_ar1, block_norm = {}, {}
     if blocks:
         for name, cols in columns.items():
+            # Each block as its own unit descriptor: its raw scale follows the other blocks' norms.
+            alone = {name: 1.0}
             r1 = [
-                recall_at_n(db_desc[:, cols], town.db_xy, q[:, cols], xy, town.threshold_m, 1)[0][0]
+                recall_at_n(
+                    weigh_blocks(db_desc, columns, alone),
+                    town.db_xy,
+                    weigh_blocks(q, columns, alone),
+                    xy,
+                    town.threshold_m,
+                    1,
+                )[0][0]
                 for _, q, xy in queries
             ]
             block_ar1[name] = round(float(np.mean(r1)), 1)
