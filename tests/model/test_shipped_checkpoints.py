@@ -12,7 +12,15 @@ from model.config import LEGACY_DEFAULTS, ModelConfig
 from model.embedder import Embedder
 from sensordata.rigs import SYNTHTOWN_CALIBRATION
 
-EXPECTED_DIM = {"image-gem": 128, "points": 128, "late-fusion": 256, "prfusion": 384, "prfusion++": 384}
+EXPECTED_DIM = {
+    "image-gem": 128,
+    "image-gem-lite0": 128,
+    "points": 128,
+    "late-fusion": 256,
+    "prfusion": 384,
+    "prfusion++": 384,
+    "prfusion++-robust": 512,
+}
 
 
 SHIPPED = sorted(p.stem for p in CHECKPOINT_DIR.glob("*.pt"))
@@ -44,5 +52,9 @@ def test_stored_config_reads_back_as_stored(variant):
     behaviour it was trained with (LEGACY_DEFAULTS), not today's defaults."""
     stored = torch.load(CHECKPOINT_DIR / f"{variant}.pt", map_location="cpu", weights_only=True)["config"]
     typed = ModelConfig.from_stored(stored).to_dict()
-    typed.pop("training")
+    typed_training = typed.pop("training")
+    stored = dict(stored)
+    stored_training = stored.pop("training", None)  # the first five recorded their recipe in meta only
     assert typed == {**LEGACY_DEFAULTS, **stored}
+    if stored_training is not None:  # training keys added since keep their defaults
+        assert {key: typed_training[key] for key in stored_training} == stored_training
