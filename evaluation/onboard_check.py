@@ -3,7 +3,7 @@
     python -m evaluation.onboard_check --onnx-root var/onnx [--checkpoints a.pt,b.pt] [--town 3003]
         [--frames 25] [--out report.json]
 
-For every checkpoint (default: the five shipped ones) it exports ``--onnx-root/<stem>`` if missing,
+For every checkpoint (default: every shipped one) it exports ``--onnx-root/<stem>`` if missing,
 renders ``--frames`` database and as many query frames of a held-out SynthTown town, asks the
 server's ``POST /v1/descriptors`` for every frame (the real app, in-process over ASGI, default rig),
 and runs ``onboard.Extractor`` on the same frames at 1 and 2 onnxruntime threads, twice each. It
@@ -120,7 +120,7 @@ def request_bytes(onnx_dir: Path, image_path: Path, points_path: Path) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m evaluation.onboard_check", description=__doc__)
     parser.add_argument("--onnx-root", type=Path, default=Path("var/onnx"))
-    parser.add_argument("--checkpoints", help="comma-separated .pt paths (default: the shipped five)")
+    parser.add_argument("--checkpoints", help="comma-separated .pt paths (default: every shipped one)")
     parser.add_argument("--town", type=int, default=3003, help="held-out SynthTown seed")
     parser.add_argument("--frames", type=int, default=25, help="database frames (and as many queries)")
     parser.add_argument("--out", type=Path, help="also write the report here as JSON")
