@@ -149,15 +149,11 @@ def score(
         for name, cols in columns.items():
             # Each block as its own unit descriptor: its raw scale follows the other blocks' norms.
             alone = {name: 1.0}
+            db_block = weigh_blocks(db_desc, columns, alone)
             r1 = [
-                recall_at_n(
-                    weigh_blocks(db_desc, columns, alone),
-                    town.db_xy,
-                    weigh_blocks(q, columns, alone),
-                    xy,
-                    town.threshold_m,
-                    1,
-                )[0][0]
+                recall_at_n(db_block, town.db_xy, weigh_blocks(q, columns, alone), xy, town.threshold_m, 1)[
+                    0
+                ][0]
                 for _, q, xy in queries
             ]
             block_ar1[name] = round(float(np.mean(r1)), 1)

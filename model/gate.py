@@ -23,6 +23,14 @@ from model.batch import Batch, presence
 AZIMUTH_SECTORS = 16
 FAR_M = 20.0  # tokens beyond this horizontal range count as "far" coverage
 QUALITY_FEATURES = 12
+# The sensors each descriptor block is built from; a block not named (f_GFM, the fused 2D) needs both.
+BLOCK_SENSORS = {"3d": ("lidar",), "cam": ("camera",)}
+
+
+def block_sensors(name: str) -> tuple[str, ...]:
+    return BLOCK_SENSORS.get(name, ("lidar", "camera"))
+
+
 FLAT_GRADIENT = 0.02  # a pixel whose grey-level steps are all below this (of [-1, 1]-ish input) is flat
 
 
@@ -78,7 +86,6 @@ class BlockGate(nn.Module):
 
     def __init__(self, blocks: tuple[str, ...], max_range_m: float, max_tokens: int, hidden: int = 32):
         super().__init__()
-        self.blocks = blocks
         self.max_range_m = max_range_m
         self.max_tokens = max_tokens
         self.mlp = nn.Sequential(
@@ -86,13 +93,10 @@ class BlockGate(nn.Module):
         )
         nn.init.zeros_(self.mlp[2].weight)
         nn.init.zeros_(self.mlp[2].bias)
-        # Which sensor each block needs to exist at all: "cam" the camera, "3d" the LiDAR.
-        self.register_buffer(
-            "needs_image", torch.tensor([name == "cam" for name in blocks]), persistent=False
-        )
-        self.register_buffer(
-            "needs_points", torch.tensor([name == "3d" for name in blocks]), persistent=False
-        )
+        # A block built from one sensor only is dropped when the frame lacks that sensor.
+        only = [block_sensors(name) for name in blocks]
+        self.register_buffer("needs_image", torch.tensor([o == ("camera",) for o in only]), persistent=False)
+        self.register_buffer("needs_points", torch.tensor([o == ("lidar",) for o in only]), persistent=False)
 
     def forward(self, batch: Batch) -> torch.Tensor:
         """B×blocks multipliers."""

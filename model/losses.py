@@ -23,6 +23,20 @@ def pairwise_distances(x: torch.Tensor) -> torch.Tensor:
     return d2.clamp(min=1e-12).sqrt()
 
 
+def hardest_distances(
+    dist: torch.Tensor, positions: torch.Tensor, positive_m: float, negative_m: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per anchor of a distance matrix: the farthest positive (≤ positive_m, other frame), the nearest
+    negative (> negative_m), and whether the anchor has both."""
+    place = torch.cdist(positions.double(), positions.double())
+    eye = torch.eye(len(dist), dtype=torch.bool, device=dist.device)
+    pos_mask = (place <= positive_m) & ~eye
+    neg_mask = place > negative_m
+    hardest_pos = dist.masked_fill(~pos_mask, float("-inf")).amax(dim=1)
+    hardest_neg = dist.masked_fill(~neg_mask, float("inf")).amin(dim=1)
+    return hardest_pos, hardest_neg, pos_mask.any(dim=1) & neg_mask.any(dim=1)
+
+
 def batch_hard_triplet_loss(
     descriptors: torch.Tensor,
     positions: torch.Tensor,
@@ -32,14 +46,9 @@ def batch_hard_triplet_loss(
 ) -> TripletStats:
     """For each anchor with at least one positive (≤ positive_m, other frame) and one negative
     (> negative_m): max(d(a, hardest p) - d(a, hardest n) + margin, 0), averaged over those anchors."""
-    dist = pairwise_distances(descriptors)
-    place = torch.cdist(positions.double(), positions.double())
-    eye = torch.eye(len(descriptors), dtype=torch.bool, device=descriptors.device)
-    pos_mask = (place <= positive_m) & ~eye
-    neg_mask = place > negative_m
-    hardest_pos = dist.masked_fill(~pos_mask, float("-inf")).amax(dim=1)
-    hardest_neg = dist.masked_fill(~neg_mask, float("inf")).amin(dim=1)
-    valid = pos_mask.any(dim=1) & neg_mask.any(dim=1)
+    hardest_pos, hardest_neg, valid = hardest_distances(
+        pairwise_distances(descriptors), positions, positive_m, negative_m
+    )
     if not bool(valid.any()):
         zero = descriptors.sum() * 0.0
         return TripletStats(zero, 0.0, 0, float("nan"), float("nan"))

@@ -27,12 +27,13 @@ from tqdm import tqdm
 
 from model.augment import augment_image, augment_points, darken_image, degrade_image, degrade_points
 from model.batch import collate
-from model.checkpoint import save_checkpoint
+from model.checkpoint import read_checkpoint, save_checkpoint
 from model.config import ModelConfig, TrainingConfig, load_config
 from model.data import REPO_ROOT, PairSampler, TownFrames, ensure_town
 from model.efficientnet import PretrainedImageBackbone
 from model.embedder import Embedder
-from model.losses import batch_hard_triplet_loss, pairwise_distances
+from model.gate import block_sensors
+from model.losses import batch_hard_triplet_loss, hardest_distances, pairwise_distances
 from model.network import PlaceNet, block_columns
 from model.preprocess import PreprocessConfig, prepare_frame
 from model.recall import recall_at_n
@@ -182,19 +183,13 @@ FAULT_TARGETS = (0.2, 0.5, 1.8)
 
 def fault_targets(blocks: tuple[str, ...], faults: torch.Tensor) -> torch.Tensor:
     """B×blocks gate targets from the sensor-fault labels (LiDAR, camera) of ``make_batch``."""
-    needs = {"3d": (True, False), "cam": (False, True)}  # (LiDAR, camera); the fused blocks need both
+    faulty_only = {"lidar": faults[:, 0] & ~faults[:, 1], "camera": faults[:, 1] & ~faults[:, 0]}
     target = torch.ones(faults.shape[0], len(blocks))
     for b, name in enumerate(blocks):
-        lidar, camera = needs.get(name, (True, True))
-        for faulty, other, uses_faulty, uses_other in (
-            (faults[:, 0], faults[:, 1], lidar, camera),
-            (faults[:, 1], faults[:, 0], camera, lidar),
-        ):
-            only_one = faulty & ~other
-            value = (
-                FAULT_TARGETS[0] if not uses_other else FAULT_TARGETS[1] if uses_faulty else FAULT_TARGETS[2]
-            )
-            target[only_one, b] = value
+        uses = block_sensors(name)
+        for sensor, frames in faulty_only.items():
+            own, fused, other = FAULT_TARGETS
+            target[frames, b] = own if uses == (sensor,) else fused if sensor in uses else other
     return target
 
 
@@ -218,16 +213,12 @@ def gate_loss(
         target = fault_targets(model.config.descriptor_blocks, faults)
         return torch.nn.functional.binary_cross_entropy(gate[present] / 2, target[present] / 2)
     columns = block_columns(model.config)
-    place = torch.cdist(xy.double(), xy.double())
-    eye = torch.eye(len(xy), dtype=torch.bool)
-    pos_mask, neg_mask = (place <= s.positive_m) & ~eye, place > s.negative_m
-    valid = pos_mask.any(dim=1) & neg_mask.any(dim=1)
     margins = []
     for name in model.config.descriptor_blocks:
         block = torch.nn.functional.normalize(descriptors[:, columns[name]].detach(), dim=1)
-        dist = pairwise_distances(block)
-        hardest_pos = dist.masked_fill(~pos_mask, float("-inf")).amax(dim=1)
-        hardest_neg = dist.masked_fill(~neg_mask, float("inf")).amin(dim=1)
+        hardest_pos, hardest_neg, valid = hardest_distances(
+            pairwise_distances(block), xy, s.positive_m, s.negative_m
+        )
         margins.append(torch.where(valid, hardest_neg - hardest_pos, torch.zeros_like(hardest_pos)))
     margin = torch.stack(margins, dim=1)
     mean = (margin * present).sum(dim=1, keepdim=True) / present.sum(dim=1, keepdim=True).clamp(min=1)
@@ -289,9 +280,7 @@ def warm_start(model: PlaceNet, entries: tuple[str, ...]) -> dict[str, list[str]
     loaded: dict[str, torch.Tensor] = {}
     for entry in entries:
         path, renames = _warm_source(entry)
-        stored = torch.load(path, map_location="cpu", weights_only=False)
-        stored = stored.get("state_dict", stored)
-        for name, tensor in stored.items():
+        for name, tensor in read_checkpoint(path)["state_dict"].items():
             target = name
             if renames is not None:
                 prefix = next((p for p in renames if name.startswith(p)), None)
