@@ -446,6 +446,7 @@ def render_index_stores(bench_dir: Path, run: int) -> str:
                 fmt(r["recall_at_1"], 3),
                 ratio,
                 fmt(r.get("rpc_floor_ms_p50"), 2),
+                fmt(r.get("server_rss_mb")),
             ]
         )
     text = table(
@@ -454,13 +455,14 @@ def render_index_stores(bench_dir: Path, run: int) -> str:
             "index",
             "consistency",
             "places",
-            "add/s (batches of 64)",
+            f"add/s (batches of {rows_in[0].get('add_batch', 64)})",
             "query p50 ms",
             "query p99 ms",
             "section query p50 ms",
             "recall@1 (revisit)",
             "p50 vs embedded",
             "RPC round trip p50 ms",
+            "Milvus RSS MB",
         ],
         rows,
     )
@@ -487,31 +489,60 @@ def render_index_stores(bench_dir: Path, run: int) -> str:
 
 
 def render_http_replicas(bench_dir: Path, run: int) -> str:
-    """``prfusion bench http --replicas ...``: 1 and 2 API replicas over one store."""
+    """``prfusion bench http --replicas ...``: 1 and 2 API replicas over one store; p50 against the
+    embedded store's single replica at the same client count."""
     report = pick(read_jsonl(bench_dir / "http-replicas.jsonl"), run, "http-replicas.jsonl")
+    base = {
+        level["clients"]: level["p50_ms"]
+        for setup in report["setups"]
+        if setup["store"] == "embedded" and setup["replicas"] == 1
+        for level in setup["queries"]
+    }
     rows = []
     for setup in report["setups"]:
         for level in setup["queries"]:
+            reference = base.get(level["clients"])
             rows.append(
                 [
                     setup["store"],
                     setup["replicas"],
                     setup["index"],
+                    fmt(setup.get("places", setup["batch_enroll"].get("frames"))),
                     fmt(setup["batch_enroll"]["frames_per_s"], 2),
                     level["clients"],
                     fmt(level["p50_ms"]),
                     fmt(level["p99_ms"]),
                     fmt(level["throughput_qps"], 2),
+                    f"{level['p50_ms'] / reference:.2f}×" if reference else "–",
                     fmt(level["server_ms"].get("search")),
                     level["errors"],
                 ]
             )
-    header = ["store", "replicas", "index", "enrol frames/s", "clients", "p50 ms", "p99 ms", "queries/s"]
-    text = table([*header, "server search ms (median)", "errors"], rows)
-    return text + (
-        f"\n\nModel {report['model']} ({report['checkpoint']}), one inference worker per replica, "
-        f"Milvus time tick {report['milvus_time_tick_ms']} ms; {report['machine']}, load average "
-        f"{report['load_average_1m']}.{recorded(report)}"
+    header = ["store", "replicas", "index", "places", "enrol frames/s", "clients", "p50 ms", "p99 ms"]
+    header += ["queries/s", "p50 vs embedded", "server search ms (median)", "errors"]
+    verdicts = [
+        f"{setup['replicas']} replica{'s' if setup['replicas'] > 1 else ''}, {level['clients']} "
+        f"client{'s' if level['clients'] > 1 else ''}: p50 {level['p50_ms'] / base[level['clients']]:.2f}× "
+        f"(target 3×: {verdict(level['p50_ms'] <= 3 * base[level['clients']])})"
+        for setup in report["setups"]
+        if setup["store"] == "milvus"
+        for level in setup["queries"]
+        if base.get(level["clients"])
+    ]
+    acceptance = (
+        f"\n\nEnd to end at {fmt(report['setups'][0].get('places', 0))} places, Milvus against the embedded "
+        "store at the same client count: " + "; ".join(verdicts) + "."
+        if verdicts
+        else ""
+    )
+    return (
+        table(header, rows)
+        + acceptance
+        + (
+            f"\n\nModel {report['model']} ({report['checkpoint']}), one inference worker per replica, "
+            f"Milvus time tick {report['milvus_time_tick_ms']} ms; {report['machine']}, load average "
+            f"{report['load_average_1m']}.{recorded(report)}"
+        )
     )
 
 

@@ -70,6 +70,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "embedded,milvus (index/base.py STORES); rows 'store-<kind>'",
     )
     parser.add_argument(
+        "--add-batch",
+        type=int,
+        default=64,
+        help="--store: places per add call (64 = the HTTP batch limit; larger to bulk-load a 1M map)",
+    )
+    parser.add_argument(
         "--milvus-uri", help="Milvus to bench against (default: start a local one, index/milvus_local.py)"
     )
     parser.add_argument(
@@ -113,6 +119,16 @@ def revisit_queries(rng: np.random.Generator, database: np.ndarray, n: int, nois
 
 def rss_mb() -> float:
     return psutil.Process().memory_info().rss / 2**20
+
+
+def process_rss_mb(pid: int | None) -> float | None:
+    """Resident memory of another process (the local Milvus: what a map of this size costs it)."""
+    try:
+        with open(f"/proc/{pid}/status") as status:
+            kb = next(int(line.split()[1]) for line in status if line.startswith("VmRSS:"))
+    except (OSError, StopIteration, TypeError):
+        return None
+    return round(kb / 1024, 1)
 
 
 def percentile_ms(samples: list[float], q: float) -> float:
@@ -410,10 +426,14 @@ def bench_place_stores(args: argparse.Namespace, places: int, kinds: list[str]) 
                     }
                 store = open_store(kind, dim=args.dim, checkpoint_sha256="bench" * 13, **options)
                 try:
-                    add_s = _enrol(store, kind, database, PlaceRecord)
+                    add_s = _enrol(store, kind, database, PlaceRecord, args.add_batch)
                     faiss.omp_set_num_threads(1)  # the service setting (index/threads.py)
                     for index_type in index_types:
-                        yield from _measure_store(args, kind, store, index_type, add_s, queries, truth)
+                        rows = _measure_store(args, kind, store, index_type, add_s, queries, truth)
+                        for row in rows:
+                            if kind == "milvus" and server is not None:
+                                row["server_rss_mb"] = process_rss_mb(server.pid)
+                            yield row
                 finally:
                     store.close()
     finally:
@@ -449,6 +469,9 @@ def _measure_store(args, kind, store, index_type, add_s, queries, truth) -> Iter
         store._client.release_collection(store.collection, timeout=120)
         store._client.load_collection(store.collection, timeout=600)
     ready_s = time.perf_counter() - started
+    # sealed segments the query node searches one by one (each with its own index): the search cost
+    # grows with their number, which depends on how the map was enrolled
+    segments = len(store._client.list_loaded_segments(store.collection)) if kind == "milvus" else None
     levels = args.milvus_consistency.split(",") if kind == "milvus" else [None]
     floor = time_single_queries(lambda q: store.ping(), queries) if kind == "milvus" else None
     enrolled_at = levels[0]  # the level the store was opened (and enrolled) at
@@ -466,7 +489,7 @@ def _measure_store(args, kind, store, index_type, add_s, queries, truth) -> Iter
             "dim": args.dim,
             "k": args.k,
             "add_per_s": round(places / add_s),
-            "add_batch": 64,
+            "add_batch": args.add_batch,
             "search_ms_p50": percentile_ms(samples, 50),
             "search_ms_p99": percentile_ms(samples, 99),
             "section_search_ms_p50": percentile_ms(section_samples, 50),
@@ -483,6 +506,7 @@ def _measure_store(args, kind, store, index_type, add_s, queries, truth) -> Iter
             # one small RPC (get_load_state) from the same client: the floor under any Milvus search
             "rpc_floor_ms_p50": percentile_ms(floor, 50) if floor else None,
             "index_ready_s": round(ready_s, 2),
+            "segments": segments,
             "machine": machine(),
         }
     if enrolled_at is not None:

@@ -6,6 +6,7 @@ micro-batches internally, so any number of frames can be passed.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -21,6 +22,20 @@ from sensordata.geometry import Calibration
 # Arithmetic of the forward pass: "fp32", or "bf16" autocast (matmuls and convolutions in bfloat16, on
 # CPUs with AMX / AVX-512-BF16 markedly faster; descriptors drift from fp32 by ~1e-3, docs/BENCHMARKS.md).
 PRECISIONS = ("fp32", "bf16")
+
+log = logging.getLogger("prfusion.model")
+
+
+def native_bf16(device: str) -> bool:
+    """Whether ``device`` computes bfloat16 in hardware. On a CPU without AVX-512-BF16 or AMX (e.g. an
+    AVX2-only AMD EPYC) oneDNN emulates it and a bf16 forward pass runs ~8x slower than fp32."""
+    if torch.device(device).type != "cpu":
+        return True
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch build without oneDNN
+        return False
+
 
 _BLANK_IMAGE = np.zeros((8, 8, 3), np.uint8)
 _NO_POINTS = np.zeros((0, 4), np.float32)
@@ -42,6 +57,11 @@ class Embedder:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         self.precision = precision
+        if precision == "bf16" and not native_bf16(device):
+            log.warning(
+                "precision bf16 on a CPU without native bfloat16 (AVX-512-BF16 / AMX): the forward pass runs "
+                "several times slower than fp32 here; set PRFUSION_PRECISION=fp32 (docs/BENCHMARKS.md)"
+            )
         self.model = model.to(device).eval()
         self.config = config
         self.device = device

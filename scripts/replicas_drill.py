@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import os
 import random
 import sys
 import tempfile
@@ -30,6 +31,7 @@ from pathlib import Path
 import httpx
 
 from index.milvus_local import LocalMilvus
+from service.settings import Settings
 from tools.server import ServerProcess
 from tools.soak import Ledger, multipart, place_batch, soak_frame, stored_place_ids
 
@@ -109,7 +111,13 @@ def main() -> int:
     run = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
     def emit(row: dict) -> None:
-        row = {"drill": row.pop("drill"), **row, "machine": "2-core CPU (shared, loaded), no GPU", "run": run}
+        row = {
+            "drill": row.pop("drill"),
+            **row,
+            "consistency": Settings.model_fields["milvus_consistency"].default,
+            "machine": f"{os.cpu_count()}-core CPU, no GPU, load average {os.getloadavg()[0]:.1f}",
+            "run": run,
+        }
         print(json.dumps(row), flush=True)
         rows.append(row)
         if args.out:

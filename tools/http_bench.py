@@ -70,6 +70,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", type=Path, help="with --replicas: append the JSON report to this file")
     parser.add_argument(
+        "--filler-places",
+        type=int,
+        default=0,
+        help="with --replicas: first fill each store with this many random unit descriptors in the "
+        "queries' section, so queries search a map of that size (e.g. 100000)",
+    )
+    parser.add_argument(
         "--milvus-time-tick-ms", type=int, default=20, help="proxy.timeTickInterval (--replicas)"
     )
     parser.add_argument(
@@ -129,6 +136,38 @@ def bench_server(
     }
     token = token or secrets.token_urlsafe(16)
     return ServerProcess(data_dir, checkpoint, None, settings, token=token).start()
+
+
+def fill_store(kind: str, env: dict[str, str], data_dir: Path, checkpoint: Path | None, places: int) -> dict:
+    """Write ``places`` random unit descriptors (section "bench", the queries' section) into the store
+    a setup's servers will open, through the store interface and before they start: enrolling a map of
+    100,000 places through HTTP would take hours of forward passes. Milvus: flushed and indexed first,
+    as a long-enrolled map is."""
+    from index.base import open_store
+    from index.bench import _wait_milvus_indexed, random_unit
+    from index.types import PlaceRecord
+    from model.checkpoint import DEFAULT_CHECKPOINT, file_sha256, read_checkpoint
+    from model.network import descriptor_dim
+    from service.state import store_options
+
+    path = checkpoint or DEFAULT_CHECKPOINT
+    dim = descriptor_dim(read_checkpoint(path)["config"])
+    fields = {name.lower().removeprefix("prfusion_"): value for name, value in env.items()}
+    settings = Settings(**fields, data_dir=data_dir)
+    started = time.perf_counter()
+    vectors = random_unit(np.random.default_rng(0), places, dim)
+    with open_store(kind, dim=dim, checkpoint_sha256=file_sha256(path), **store_options(settings)) as store:
+        for start in tqdm(range(0, places, 1000), desc=f"{kind} filler", unit="batch", file=sys.stderr):
+            store.add(
+                [
+                    PlaceRecord(f"filler-{i:08d}", "bench", float(i), 0.0, vectors[i], f"filler{i}")
+                    for i in range(start, min(start + 1000, places))
+                ]
+            )
+        if kind == "milvus":
+            store.snapshot()
+            _wait_milvus_indexed(store, places)
+    return {"places": places, "dim": dim, "seconds": round(time.perf_counter() - started, 1)}
 
 
 def measure_queries(
@@ -329,6 +368,9 @@ def run_replicas(args: argparse.Namespace) -> dict:
                         "PRFUSION_MILVUS_COLLECTION_PREFIX": f"bench{number}_",
                     }
                 data_dir = Path(root) / f"setup{number}"
+                filler = None
+                if args.filler_places:
+                    filler = fill_store(kind, env, data_dir, args.checkpoint, args.filler_places)
                 servers = [
                     bench_server(args.checkpoint, data_dir, 8, 1, workers=1, env=env, token=token)
                     for _ in range(replicas)
@@ -356,6 +398,8 @@ def run_replicas(args: argparse.Namespace) -> dict:
                         "index": f"{info.get('index_backend')}/{info.get('index_type')}",
                         "workers_per_replica": 1,
                         "batch_enroll": enroll,
+                        "filler": filler,
+                        "places": (filler or {}).get("places", 0) + len(db_frames),
                         "queries": queries,
                     }
                 )
@@ -364,7 +408,7 @@ def run_replicas(args: argparse.Namespace) -> dict:
                 milvus.stop()
     return {
         "bench": "http-replicas",
-        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores (shared, loaded), no GPU",
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, no GPU",
         "load_average_1m": round(os.getloadavg()[0], 2),
         "model": info["model"],
         "checkpoint": str(args.checkpoint) if args.checkpoint else "shipped default",

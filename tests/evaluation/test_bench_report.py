@@ -275,14 +275,15 @@ def test_store_blocks_say_whether_milvus_met_the_targets(tmp_path):
                 "load_average_1m": 9.0,
                 "setups": [
                     {
-                        "store": "milvus",
-                        "replicas": 2,
-                        "index": "milvus/HNSW",
+                        "store": store,
+                        "replicas": replicas,
+                        "index": index,
+                        "places": 100_016,
                         "batch_enroll": {"frames_per_s": 3.5},
                         "queries": [
                             {
                                 "clients": 4,
-                                "p50_ms": 100.0,
+                                "p50_ms": p50,
                                 "p99_ms": 300.0,
                                 "throughput_qps": 9.5,
                                 "server_ms": {"search": 30.0},
@@ -290,10 +291,20 @@ def test_store_blocks_say_whether_milvus_met_the_targets(tmp_path):
                             }
                         ],
                     }
+                    for store, replicas, index, p50 in (
+                        ("embedded", 1, "faiss/ivf", 80.0),
+                        ("milvus", 2, "milvus/HNSW", 100.0),
+                    )
                 ],
             }
         ],
     )
-    assert "| milvus | 2 | milvus/HNSW | 3.50 | 4 | 100.0 | 300.0 | 9.50 | 30.0 | 0 |" in (
-        bench_report.render_http_replicas(tmp_path, -1)
+    text = bench_report.render_http_replicas(tmp_path, -1)
+    assert (
+        "| embedded | 1 | faiss/ivf | 100,016 | 3.50 | 4 | 80.0 | 300.0 | 9.50 | 1.00× | 30.0 | 0 |" in text
     )
+    assert "| milvus | 2 | milvus/HNSW | 100,016 | 3.50 | 4 | 100.0 | 300.0 | 9.50 | 1.25× | 30.0 | 0 |" in (
+        text
+    )
+    assert "End to end at 100,016 places" in text
+    assert "2 replicas, 4 clients: p50 1.25× (target 3×: met)" in text

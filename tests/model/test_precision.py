@@ -56,3 +56,16 @@ def test_bf16_runs_every_image_branch_and_the_missing_sensor_path(tmp_path, cali
     embedder = Embedder.load(path, precision="bf16")
     out = embedder.embed([image, image, None], [points, None, points], [calib] * 3)
     assert out.shape[0] == 3 and np.all(np.isfinite(out))
+
+
+def test_bf16_without_native_support_says_so_at_load(tiny_checkpoint, monkeypatch, caplog):
+    """An AVX2-only CPU emulates bfloat16 (~8x slower than fp32, docs/BENCHMARKS.md): the operator is told."""
+    from model import embedder as embedder_module
+
+    monkeypatch.setattr(embedder_module, "native_bf16", lambda device: False)
+    with caplog.at_level("WARNING", logger="prfusion.model"):
+        Embedder.load(tiny_checkpoint, precision="fp32")
+    assert not caplog.records
+    with caplog.at_level("WARNING", logger="prfusion.model"):
+        Embedder.load(tiny_checkpoint, precision="bf16")
+    assert any("PRFUSION_PRECISION=fp32" in r.getMessage() for r in caplog.records)
