@@ -433,10 +433,14 @@ def render_index_stores(bench_dir: Path, run: int) -> str:
         tick = f", tick {r['time_tick_ms']} ms" if r.get("time_tick_ms") and r.get("consistency") else ""
         if r.get("consistency") == "CommitWait" and r.get("graceful_ms") is not None:
             tick = f" (writes +{r['graceful_ms']} ms){tick}"
+        settings = ", ".join(f"{k.rsplit('.', 1)[-1]} {v}" for k, v in (r.get("milvus_config") or {}).items())
+        index = r.get("store_index_type") or "–"
+        if settings:
+            index += f" ({settings})"
         rows.append(
             [
                 r["index"].removeprefix("store-"),
-                r.get("store_index_type") or "–",
+                index,
                 (r.get("consistency") or "–") + tick,
                 fmt(r["places"]),
                 fmt(r["add_per_s"]),

@@ -93,6 +93,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="proxy.timeTickInterval of the local Milvus",
     )
     parser.add_argument(
+        "--milvus-config",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a setting of the local Milvus (repeatable), e.g. dataCoord.segment.sealProportion=0.9",
+    )
+    parser.add_argument(
         "--milvus-graceful-ms",
         type=int,
         default=DEFAULT_GRACEFUL_MS,
@@ -119,6 +126,15 @@ def revisit_queries(rng: np.random.Generator, database: np.ndarray, n: int, nois
 
 def rss_mb() -> float:
     return psutil.Process().memory_info().rss / 2**20
+
+
+def milvus_config(items: list[str]) -> dict[str, str]:
+    """``KEY=VALUE`` flags as the local server's extra settings."""
+    pairs = [item.partition("=") for item in items]
+    bad = [item for item, (_, sep, value) in zip(items, pairs, strict=True) if not sep or not value]
+    if bad:
+        raise SystemExit(f"--milvus-config wants KEY=VALUE, got {bad[0]!r}")
+    return {key.strip(): value.strip() for key, _, value in pairs}
 
 
 def process_rss_mb(pid: int | None) -> float | None:
@@ -413,6 +429,7 @@ def bench_place_stores(args: argparse.Namespace, places: int, kinds: list[str]) 
                             tempfile.mkdtemp(prefix="prfusion-bench-milvus-"),
                             time_tick_ms=args.milvus_time_tick_ms,
                             graceful_ms=args.milvus_graceful_ms,
+                            extra_config=milvus_config(args.milvus_config),
                         )
                         server.start()
                     index_types = args.milvus_index.split(",")
@@ -433,6 +450,7 @@ def bench_place_stores(args: argparse.Namespace, places: int, kinds: list[str]) 
                         for row in rows:
                             if kind == "milvus" and server is not None:
                                 row["server_rss_mb"] = process_rss_mb(server.pid)
+                                row["milvus_config"] = server.extra_config or None
                             yield row
                 finally:
                     store.close()

@@ -186,3 +186,19 @@ def test_revisit_queries_are_nearest_to_their_source():
 def test_ann_config_rejects_bad_parameters(bad):
     with pytest.raises(ValueError):
         AnnConfig(**bad)
+
+
+def test_bench_milvus_config_flags_become_server_settings():
+    assert bench.milvus_config(["dataCoord.segment.maxSize=1024", " a.b = 0.9 "]) == {
+        "dataCoord.segment.maxSize": "1024",
+        "a.b": "0.9",
+    }
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        bench.milvus_config(["dataCoord.segment.maxSize"])
+
+
+def test_process_rss_of_this_process_and_of_none():
+    import os
+
+    assert bench.process_rss_mb(os.getpid()) > 1
+    assert bench.process_rss_mb(None) is None
