@@ -485,9 +485,11 @@ def render_index_stores(bench_dir: Path, run: int) -> str:
             for r in strong
         ]
         text += (
-            f"\n\nAcceptance at {fmt(strong[0]['places'])} places, Milvus at the consistency levels that "
-            "keep what one replica acknowledged visible to the next query on any replica "
-            "(CommitWait, Strong): " + "; ".join(verdicts) + f". Machine: {rows_in[0].get('machine')}."
+            f"\n\nAt {fmt(strong[0]['places'])} places against issue 21's targets (set at 100,000), "
+            "Milvus at the consistency levels that keep what one replica acknowledged visible to "
+            "the next query on any replica (CommitWait, Strong): "
+            + "; ".join(verdicts)
+            + f". Machine: {rows_in[0].get('machine')}."
         )
     return text
 
