@@ -8,7 +8,7 @@ threads round differently (last-bit differences between 1 and 2 threads).
 
 Bit-identity holds on the CPU kind the references were written on (``host.json``: torch's CPU
 capability, e.g. AVX512). On another kind, oneDNN's kernels and numpy's vectorised maths round
-differently: the renderer's frames differ in their last bits (those rows are not compared) and the
+differently: the renderer's frames come out with other bytes (those rows are not compared) and the
 descriptors of the fixed example frames differ by ~1e-7 (measured on an AVX2 host: <= 9e-8), so there
 they must agree within ``FOREIGN_CPU_ATOL``. Regenerate the references (only when a change of the
 model's output is intended) with:
