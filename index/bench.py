@@ -139,12 +139,12 @@ def milvus_config(items: list[str]) -> dict[str, str]:
 
 def process_rss_mb(pid: int | None) -> float | None:
     """Resident memory of another process (the local Milvus: what a map of this size costs it)."""
-    try:
-        with open(f"/proc/{pid}/status") as status:
-            kb = next(int(line.split()[1]) for line in status if line.startswith("VmRSS:"))
-    except (OSError, StopIteration, TypeError):
+    if pid is None:
         return None
-    return round(kb / 1024, 1)
+    try:
+        return round(psutil.Process(pid).memory_info().rss / 2**20, 1)
+    except psutil.Error:
+        return None
 
 
 def percentile_ms(samples: list[float], q: float) -> float:
