@@ -319,6 +319,10 @@ class ModelConfig(_Section):
     # True (fusion head): a fourth block "cam", the image features GeM-pooled before fusion, so the
     # descriptor keeps a camera-only view of the place that a degraded LiDAR cannot spoil.
     camera_block: bool = False
+    # True (fusion head): a last block "lidar" from a second point backbone of its own, never fused, so the
+    # descriptor keeps a LiDAR-only view as good as the points model's that a degraded camera cannot spoil
+    # (the fused "3d" block carries the image too). Warm-started from points.pt (docs/MODEL.md).
+    lidar_block: bool = False
     # True (needs block_weights): model/gate.py's sensor-quality gate scales each unit block per frame.
     block_gate: bool = False
     lfm_window: tuple[int, int] = (1, 1)
@@ -334,8 +338,8 @@ class ModelConfig(_Section):
                 raise ValueError(f"block_weights {weights} must map some of {names} to weights >= 0")
             if not any(weights.get(n, 0) > 0 for n in names):
                 raise ValueError(f"block_weights {weights} give every block weight 0")
-        if (self.camera_block or self.block_gate) and self.head != "fusion":
-            raise ValueError("camera_block and block_gate are for the fusion head")
+        if (self.camera_block or self.lidar_block or self.block_gate) and self.head != "fusion":
+            raise ValueError("camera_block, lidar_block and block_gate are for the fusion head")
         if self.block_gate and self.block_weights is None:
             raise ValueError("block_gate needs block_weights (it scales the unit-normalised blocks)")
         if self.channels % self.attention.heads:
@@ -367,7 +371,10 @@ class ModelConfig(_Section):
             return ("2d",) if self.head == "image" else ("3d",)
         gfm = self.head == "fusion" and self.gfm and self.descriptor_gfm
         blocks = ("f_gfm", "2d", "3d") if gfm else ("2d", "3d")
-        return (*blocks, "cam") if self.head == "fusion" and self.camera_block else blocks
+        if self.head == "fusion":
+            blocks = (*blocks, "cam") if self.camera_block else blocks
+            blocks = (*blocks, "lidar") if self.lidar_block else blocks
+        return blocks
 
     @property
     def uses_images(self) -> bool:
@@ -410,6 +417,7 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "image_cut_stride": 8,
     "missing_sensor_path": False,
     "camera_block": False,
+    "lidar_block": False,
     "block_gate": False,
 }
 

@@ -24,7 +24,7 @@ AZIMUTH_SECTORS = 16
 FAR_M = 20.0  # tokens beyond this horizontal range count as "far" coverage
 QUALITY_FEATURES = 12
 # The sensors each descriptor block is built from; a block not named (f_GFM, the fused 2D) needs both.
-BLOCK_SENSORS = {"3d": ("lidar",), "cam": ("camera",)}
+BLOCK_SENSORS = {"3d": ("lidar",), "cam": ("camera",), "lidar": ("lidar",)}
 
 
 def block_sensors(name: str) -> tuple[str, ...]:
@@ -101,8 +101,12 @@ class BlockGate(nn.Module):
     def forward(self, batch: Batch) -> torch.Tensor:
         """B×blocks multipliers."""
         feats = quality_features(batch, self.max_range_m, self.max_tokens)
+        return self.weigh(feats, *presence(batch))
+
+    def weigh(self, feats: torch.Tensor, has_image: torch.Tensor, has_points: torch.Tensor) -> torch.Tensor:
+        """B×blocks multipliers from precomputed ``quality_features``: what `model.gate_fit` fits the gate
+        through without running the network again."""
         weights = 2.0 * torch.sigmoid(self.mlp(feats))
-        has_image, has_points = presence(batch)
         dropped = (self.needs_image[None, :] & ~has_image[:, None]) | (
             self.needs_points[None, :] & ~has_points[:, None]
         )

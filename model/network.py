@@ -66,6 +66,18 @@ class PlaceNet(nn.Module):
             self.fc_cam = nn.Linear(c, c)
             nn.init.eye_(self.fc_cam.weight)  # starts as the plain GeM pool, as an image-gem's descriptor
             nn.init.zeros_(self.fc_cam.bias)
+        self.lidar_backbone = self.gem_lidar = None
+        if config.lidar_block:
+            # The LiDAR's own block: a second point backbone that fusion never touches (the points model's).
+            pb = config.point_backbone
+            self.lidar_backbone = PointBackbone(
+                c,
+                point_width=pb.point_width,
+                voxel_width=pb.voxel_width,
+                knn=pb.knn,
+                message_layers=pb.message_layers,
+            )
+            self.gem_lidar = GeM()
         if config.block_gate:
             pre = self.preprocess_config
             self.block_gate = BlockGate(config.descriptor_blocks, pre.max_range_m, pre.max_tokens_3d)
@@ -144,6 +156,9 @@ class PlaceNet(nn.Module):
             parts.append(self.fc_3d(self.gem_3d(f3d, mask)))
         if self.gem_cam is not None and self.fc_cam is not None:
             parts.append(self.fc_cam(self.gem_cam(f_cam)))
+        if self.lidar_backbone is not None and self.gem_lidar is not None:
+            lidar = self.gem_lidar(self.lidar_backbone(batch), mask)
+            parts.append(torch.where(presence(batch)[1][:, None], lidar, torch.zeros_like(lidar)))
         if self.head == "late" and (batch.has_image is not None or batch.has_points is not None):
             # A missing sensor's block is zero, so the (normalised) descriptor is the present block alone,
             # unit length like any other: docs/MODEL.md § "Queries with one sensor missing".

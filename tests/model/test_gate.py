@@ -44,6 +44,7 @@ def test_camera_block_is_a_fourth_block():
     [
         ("prfusion++", {"block_gate": True}, "needs block_weights"),
         ("late-fusion", {"camera_block": True}, "fusion head"),
+        ("points", {"lidar_block": True}, "fusion head"),
         ("image-gem", {"block_gate": True, "block_weights": {"2d": 1.0}}, "fusion head"),
     ],
 )

@@ -1,0 +1,320 @@
+"""`python -m model.gate_fit`: refit a trained checkpoint's block gate for retrieval, the network frozen.
+
+Why: trained inside the network, the gate learnt either a near-constant re-weighting (through the triplet
+loss) or a binary "this sensor is faulty" switch (fault targets), which treats eight beams like no LiDAR at
+all (docs/experiments/2026-12-15-issue-20-gate.md). Re-weighting the frozen blocks per cell by hand shows
+what the blocks can do when weighed well (docs/experiments/2026-12-24-issue-20-gate-refit.md); this module
+learns that weighting per frame instead.
+
+How: every frame of the training towns is embedded once: the map (each town's database run) clean, the
+query runs ``copies`` times under the training recipe's own augmentation (``model.train.make_batch``:
+modality dropout, model.augment's degradations, night darkening; never the evaluation's degradations).
+Each frame keeps its unit descriptor blocks and its ``quality_features``. The gate MLP alone is then fitted
+on those tensors by a listwise loss: per query, the softmax over its town's whole map of the gated
+descriptor similarities, maximising the mass on map frames within ``positive_m``. A fit takes seconds per
+step because the network never runs again. The validation town, embedded the same way, picks the step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from model.batch import collate, presence
+from model.checkpoint import build_model, file_sha256, read_checkpoint, save_checkpoint
+from model.config import ModelConfig, load_config
+from model.data import TownFrames
+from model.gate import BlockGate, quality_features
+from model.network import block_columns
+from model.preprocess import prepare_frame
+from model.recall import recall_at_n
+from model.train import fault_targets, load_towns, make_batch, warm_start
+
+log = logging.getLogger("prfusion.model")
+CHUNK = 8  # frames per forward pass
+AUGMENT_VERSION = "a2"  # part of the cache key: bump when model.augment changes what a query is
+
+
+@dataclass
+class GateSet:
+    """One town's frames as the gate sees them: unit blocks N×K×C, quality features N×F, presence, place."""
+
+    name: str
+    blocks: torch.Tensor
+    feats: torch.Tensor
+    has_image: torch.Tensor
+    has_points: torch.Tensor
+    xy: torch.Tensor
+    is_map: torch.Tensor
+    faults: torch.Tensor  # N×2 (LiDAR, camera) degraded or removed, as make_batch labels them
+
+
+def _unit_blocks(descriptors: torch.Tensor, columns: dict[str, slice]) -> torch.Tensor:
+    """The descriptor's blocks, each unit length again (a block the gate dropped stays zero)."""
+    return torch.stack([F.normalize(descriptors[:, cols], dim=1) for cols in columns.values()], dim=1)
+
+
+@torch.no_grad()
+def _embed_batch(model, batch) -> tuple[torch.Tensor, ...]:
+    pre = model.preprocess_config
+    feats = quality_features(batch, pre.max_range_m, pre.max_tokens_3d)
+    has_image, has_points = presence(batch)
+    return _unit_blocks(model(batch), block_columns(model.config)), feats, has_image, has_points
+
+
+def embed_town(model, town: TownFrames, copies: int, rng: np.random.Generator) -> GateSet:
+    """The map frames clean, every query-run frame ``copies`` times through ``make_batch``'s augmentation."""
+    settings = model.config.training
+    pre = model.preprocess_config
+    calibrated = model.config.uses_calibration
+    map_idx = np.flatnonzero(
+        np.isin(town.run_id, [i for i, r in enumerate(town.run_roles) if r == "database"])
+    )
+    query_idx = np.setdiff1d(np.arange(len(town)), map_idx)
+    parts, xy, is_map, faults = [], [], [], []
+    todo = [(map_idx[i : i + CHUNK], True) for i in range(0, len(map_idx), CHUNK)]
+    for _ in range(copies):
+        todo += [(query_idx[i : i + CHUNK], False) for i in range(0, len(query_idx), CHUNK)]
+    for idx, clean in tqdm(todo, desc=f"gate set {town.name}", leave=False):
+        if clean:
+            calib = town.calib if calibrated else None
+            frames = [prepare_frame(town.images[i], town.points[i], calib, pre) for i in idx]
+            batch, fault = collate(frames), torch.zeros(len(idx), 2, dtype=torch.bool)
+        else:
+            batch, _, fault = make_batch(town, idx, pre, calibrated, settings, rng)
+        parts.append(_embed_batch(model, batch))
+        xy.append(torch.from_numpy(town.xy[idx]))
+        is_map.append(torch.full((len(idx),), clean))
+        faults.append(fault)
+    blocks, feats, has_image, has_points = (torch.cat(p) for p in zip(*parts, strict=True))
+    return GateSet(
+        town.name,
+        blocks,
+        feats,
+        has_image,
+        has_points,
+        torch.cat(xy).float(),
+        torch.cat(is_map),
+        torch.cat(faults),
+    )
+
+
+def gated_descriptors(gate: BlockGate, weights: torch.Tensor, s: GateSet) -> torch.Tensor:
+    """The descriptors PlaceNet would output with ``gate``: weighted, gated unit blocks, normalised."""
+    g = gate.weigh(s.feats, s.has_image, s.has_points)
+    return F.normalize((s.blocks * (weights[None, :] * g)[..., None]).flatten(1), dim=1)
+
+
+def listwise_loss(desc: torch.Tensor, s: GateSet, positive_m: float, temperature: float) -> torch.Tensor:
+    """Mean over queries with a map frame within ``positive_m`` of -log(softmax mass on those frames)."""
+    maps, queries = desc[s.is_map], desc[~s.is_map]
+    logits = queries @ maps.T / temperature
+    positive = torch.cdist(s.xy[~s.is_map], s.xy[s.is_map]) <= positive_m
+    keep = positive.any(dim=1)
+    positive_mass = torch.logsumexp(logits.masked_fill(~positive, float("-inf")), dim=1)
+    return (torch.logsumexp(logits, dim=1) - positive_mass)[keep].mean()
+
+
+def fault_loss(gate: BlockGate, s: GateSet, blocks: tuple[str, ...]) -> torch.Tensor:
+    """Binary cross-entropy of the gate against the training's fault targets (blocks a sensor's absence drops
+    have none)."""
+    g = gate.weigh(s.feats, s.has_image, s.has_points)
+    present = g.detach() > 0
+    target = fault_targets(blocks, s.faults)
+    return F.binary_cross_entropy(g[present] / 2, target[present] / 2)
+
+
+def recall_at_1(desc: torch.Tensor, s: GateSet, threshold_m: float = 25.0) -> float:
+    """R@1 (percent) of the set's queries against its map, as the evaluation scores it."""
+    d, xy = desc.numpy(), s.xy.numpy()
+    m = s.is_map.numpy()
+    return float(recall_at_n(d[m], xy[m], d[~m], xy[~m], threshold_m, 1)[0][0])
+
+
+def fit(
+    gate: BlockGate,
+    weights: torch.Tensor,
+    train: list[GateSet],
+    val: GateSet,
+    steps: int,
+    lr: float,
+    positive_m: float,
+    temperature: float,
+    fault_weight: float = 0.0,
+    blocks: tuple[str, ...] = (),
+) -> tuple[BlockGate, list[dict]]:
+    """Full-batch Adam on the listwise loss over every training town, plus ``fault_weight`` times the
+    training's fault-target loss (``model.train.fault_targets``) as a prior; returns the gate of the step with
+    the best validation R@1 (ties: the later step) and the history."""
+    gate = copy.deepcopy(gate)
+    optimizer = torch.optim.Adam(gate.parameters(), lr=lr)
+    best, best_state, history = -1.0, copy.deepcopy(gate.state_dict()), []
+    for step in tqdm(range(steps + 1), desc="gate fit", leave=False):
+        if step:
+            optimizer.zero_grad()
+            loss = torch.stack(
+                [
+                    listwise_loss(gated_descriptors(gate, weights, s), s, positive_m, temperature)
+                    + (fault_weight * fault_loss(gate, s, blocks) if fault_weight else 0.0)
+                    for s in train
+                ]
+            ).mean()
+            loss.backward()
+            optimizer.step()
+        if step % 25 == 0:
+            with torch.no_grad():
+                val_r1 = recall_at_1(gated_descriptors(gate, weights, val), val)
+                val_loss = float(
+                    listwise_loss(gated_descriptors(gate, weights, val), val, positive_m, temperature)
+                )
+            history.append({"step": step, "val_r1": round(val_r1, 2), "val_loss": round(val_loss, 4)})
+            log.info("gate fit step %d: validation R@1 %.2f, loss %.4f", step, val_r1, val_loss)
+            if val_r1 >= best:
+                best, best_state = val_r1, copy.deepcopy(gate.state_dict())
+    gate.load_state_dict(best_state)
+    return gate, history
+
+
+def _source_model(args, parser) -> tuple[torch.nn.Module, ModelConfig, dict, list[tuple[str, str]]]:
+    """The frozen network (eval mode), its config, the meta to build on and its (path, sha256) sources."""
+    if args.checkpoint is not None:
+        payload = read_checkpoint(args.checkpoint)
+        config, meta = payload["config"], dict(payload.get("meta") or {})
+        meta.pop("train_state", None)
+        sources = [(str(args.checkpoint), file_sha256(args.checkpoint))]
+    else:
+        config = load_config(args.config)
+        sources = [(entry, file_sha256(entry.split("|")[0])) for entry in config.training.init_from]
+        if not sources:
+            parser.error(
+                f"{args.config}: training.init_from names no checkpoints to compose the network from"
+            )
+    if not config.block_gate:
+        parser.error(f"{args.checkpoint or args.config} has no block gate (config block_gate is false)")
+    model = build_model(config)
+    if args.checkpoint is not None:
+        model.load_state_dict(payload["state_dict"])
+    else:
+        warm = warm_start(model, config.training.init_from)
+        fresh = [k for k in warm["fresh"] if not k.startswith("block_gate.")]
+        if fresh:
+            parser.error(f"{args.config}: init_from leaves {fresh[:5]} untrained; only the gate may be fresh")
+        meta = {"trained": True, "composed_from": list(config.training.init_from), "warm_start": warm}
+    return model.eval(), config, meta, sources
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m model.gate_fit", description=__doc__.split("\n\n")[0])
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--checkpoint", type=Path, help="a trained checkpoint with block_gate")
+    source.add_argument(
+        "--config",
+        help="a variant or config JSON with block_gate whose training.init_from composes the network from "
+        "trained checkpoints (what they do not give starts fresh)",
+    )
+    parser.add_argument("--out", type=Path, required=True, help="where the refitted checkpoint goes")
+    parser.add_argument(
+        "--copies", type=int, default=3, help="augmented draws of every query frame (default 3)"
+    )
+    parser.add_argument("--steps", type=int, default=400)
+    parser.add_argument("--lr", type=float, default=3e-3)
+    parser.add_argument(
+        "--temperature", type=float, default=0.05, help="of the listwise softmax (default 0.05)"
+    )
+    parser.add_argument(
+        "--fresh", action="store_true", help="start from an untrained gate, not the stored one"
+    )
+    parser.add_argument(
+        "--fault-weight", type=float, default=0.0, help="weight of the fault-target prior (default 0: none)"
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--cache", type=Path, help="keep the embedded frames here, keyed by checkpoint, copies and seed"
+    )
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    started = time.time()
+    model, config, meta, sources = _source_model(args, parser)
+    settings = config.training
+    source_sha = hashlib.sha256("".join(sha for _, sha in sources).encode()).hexdigest()
+    cached = (
+        args.cache / f"{source_sha[:16]}-{AUGMENT_VERSION}-c{args.copies}-s{args.seed}.pt"
+        if args.cache
+        else None
+    )
+    if cached is not None and cached.is_file():
+        sets = [GateSet(**d) for d in torch.load(cached, weights_only=True)]
+    else:
+        rng = np.random.default_rng([args.seed, 20])
+        towns, val_town = load_towns(settings)  # the checkpoint's own training and validation towns
+        sets = [embed_town(model, town, args.copies, rng) for town in [*towns, val_town]]
+        if cached is not None:
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            torch.save([vars(s) for s in sets], cached)
+    train, val = sets[:-1], sets[-1]
+    embedded_s = time.time() - started
+    gate = model.block_gate
+    if args.fresh:
+        torch.manual_seed(args.seed)
+        gate = BlockGate(config.descriptor_blocks, gate.max_range_m, gate.max_tokens)
+    weights = torch.tensor([config.block_weights.get(name, 0.0) for name in config.descriptor_blocks])
+    with torch.no_grad():
+        before = recall_at_1(gated_descriptors(model.block_gate, weights, val), val)
+    fitted, history = fit(
+        gate,
+        weights,
+        train,
+        val,
+        args.steps,
+        args.lr,
+        settings.positive_m,
+        args.temperature,
+        args.fault_weight,
+        config.descriptor_blocks,
+    )
+    model.block_gate.load_state_dict(fitted.state_dict())
+    meta["gate_fit"] = {
+        "from": [path for path, _ in sources],
+        "from_sha256": [sha for _, sha in sources],
+        "command": "python -m model.gate_fit " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "copies": args.copies,
+        "steps": args.steps,
+        "lr": args.lr,
+        "temperature": args.temperature,
+        "fault_weight": args.fault_weight,
+        "fresh": args.fresh,
+        "val_r1_before": round(before, 2),
+        "history": history,
+        "embed_wall_s": round(embedded_s, 1),
+        "wall_s": round(time.time() - started, 1),
+    }
+    sha = save_checkpoint(args.out, model, replace(config), meta)
+    sidecar = {"variant": config.variant, "checkpoint_sha256": sha, "config": config.to_dict(), **meta}
+    args.out.with_suffix(".json").write_text(json.dumps(sidecar, indent=2) + "\n")
+    log.info(
+        "validation R@1 of the degraded-query set: %.2f with the stored gate, %.2f refitted; %s (sha256 %s)",
+        before,
+        max(h["val_r1"] for h in history),
+        args.out,
+        sha[:12],
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    logging.basicConfig(format="%(message)s")
+    logging.getLogger("prfusion").setLevel(logging.INFO)
+    raise SystemExit(main())

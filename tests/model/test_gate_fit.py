@@ -1,0 +1,214 @@
+"""Refitting a checkpoint's block gate on frozen blocks (model/gate_fit.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import model.train as train_mod
+from model.batch import collate
+from model.checkpoint import build_model, init_checkpoint, read_checkpoint
+from model.config import load_config
+from model.data import TownFrames
+from model.embedder import Embedder
+from model.gate import QUALITY_FEATURES, BlockGate
+from model.gate_fit import GateSet, _embed_batch, fit, gated_descriptors, listwise_loss, main
+from model.network import block_columns
+from model.preprocess import prepare_frame
+from sensordata.registry import open_dataset
+from tests.helpers.datasets import write_tiny_dataset
+from tests.helpers.model import TINY
+
+GATED = {
+    **TINY,
+    "camera_block": True,
+    "block_gate": True,
+    "missing_sensor_path": True,
+    "block_weights": {"f_gfm": 0.5, "2d": 1.0, "3d": 1.0, "cam": 1.0},
+    "training": {"train_seeds": [1], "val_seed": 2, "eval_seeds": [3], "modality_dropout": 0.3},
+}
+
+
+def _weights(config) -> torch.Tensor:
+    return torch.tensor([config.block_weights.get(n, 0.0) for n in config.descriptor_blocks])
+
+
+def test_gated_descriptors_are_what_the_network_serves(frames, calib):
+    """The fit optimises exactly the descriptor PlaceNet outputs, for any gate, with a sensor missing too."""
+    torch.manual_seed(0)
+    config = load_config("prfusion++", GATED)
+    model = build_model(config).eval()
+    torch.nn.init.normal_(model.block_gate.mlp[2].weight, std=0.5)  # a gate that is not 1 everywhere
+    pre = model.preprocess_config
+    prepared = [prepare_frame(img, pts, calib, pre) for img, pts in frames]
+    prepared.append(prepare_frame(frames[0][0], None, calib, pre))
+    batch = collate(prepared)
+    blocks, feats, has_image, has_points = _embed_batch(model, batch)
+    n = len(prepared)
+    s = GateSet(
+        "t",
+        blocks,
+        feats,
+        has_image,
+        has_points,
+        torch.zeros(n, 2),
+        torch.zeros(n, dtype=torch.bool),
+        torch.zeros(n, 2, dtype=torch.bool),
+    )
+    with torch.no_grad():
+        served = model(batch)
+        refit = gated_descriptors(model.block_gate, _weights(config), s)
+    assert torch.allclose(served, refit, atol=1e-5)
+
+
+def _two_block_set(n_places: int, copies: int, seed: int) -> GateSet:
+    """Block "cam" names the place (plus a little noise), block "3d" is noise: a map of ``n_places`` frames
+    and ``copies`` queries of each place."""
+    g = torch.Generator().manual_seed(seed)
+    place = torch.nn.functional.normalize(torch.randn(n_places, 16, generator=g), dim=1)
+    ids = torch.cat([torch.arange(n_places), torch.arange(n_places).repeat(copies)])
+    cam = torch.nn.functional.normalize(place[ids] + 0.3 * torch.randn(len(ids), 16, generator=g), dim=1)
+    lidar = torch.nn.functional.normalize(torch.randn(len(ids), 16, generator=g), dim=1)
+    n = len(ids)
+    return GateSet(
+        "synthetic",
+        torch.stack([lidar, cam], dim=1),
+        torch.rand(n, QUALITY_FEATURES, generator=g),
+        torch.ones(n, dtype=torch.bool),
+        torch.ones(n, dtype=torch.bool),
+        torch.stack([ids.float() * 100.0, torch.zeros(n)], dim=1),
+        torch.arange(n) < n_places,
+        torch.zeros(n, 2, dtype=torch.bool),
+    )
+
+
+def test_the_fit_turns_up_the_block_that_tells_places_apart():
+    train, val = _two_block_set(20, 3, 0), _two_block_set(20, 3, 1)
+    gate = BlockGate(("3d", "cam"), 60.0, 96)
+    weights = torch.ones(2)
+    before = listwise_loss(gated_descriptors(gate, weights, train), train, 10.0, 0.05).item()
+    fitted, history = fit(gate, weights, [train], val, 100, 0.05, 10.0, 0.05)
+    after = listwise_loss(gated_descriptors(fitted, weights, train), train, 10.0, 0.05).item()
+    assert after < before
+    with torch.no_grad():
+        g = fitted.weigh(train.feats, train.has_image, train.has_points)
+    assert g[:, 1].mean() > 1.5 * g[:, 0].mean()
+    assert history[0]["step"] == 0 and history[-1]["step"] == 100
+    assert max(h["val_r1"] for h in history) >= history[0]["val_r1"]
+
+
+@pytest.fixture
+def tiny_town(tmp_path, monkeypatch) -> TownFrames:
+    town = TownFrames.load(open_dataset(write_tiny_dataset(tmp_path / "tiny")), progress=False)
+    monkeypatch.setattr(train_mod, "load_town", lambda seed, frames: town)
+    return town
+
+
+def test_the_command_refits_the_gate_and_nothing_else(tiny_town, tmp_path):
+    source, out = tmp_path / "gated.pt", tmp_path / "refit.pt"
+    init_checkpoint(source, "prfusion++", GATED, seed=3)
+    assert (
+        main(
+            [
+                "--checkpoint",
+                str(source),
+                "--out",
+                str(out),
+                "--steps",
+                "25",
+                "--copies",
+                "1",
+                "--threads",
+                "1",
+                "--cache",
+                str(tmp_path / "cache"),
+            ]
+        )
+        == 0
+    )
+    before, after = read_checkpoint(source), read_checkpoint(out)
+    changed = {k for k, v in after["state_dict"].items() if not torch.equal(v, before["state_dict"][k])}
+    assert changed and all(k.startswith("block_gate.") for k in changed)
+    record = after["meta"]["gate_fit"]
+    assert record["steps"] == 25 and len(record["history"]) == 2 and record["from_sha256"]
+    assert Embedder.load(out).descriptor_dim == 4 * TINY["channels"]
+    # The second fit reads the embedded frames back instead of running the network again.
+    assert len(list((tmp_path / "cache").iterdir())) == 1
+    assert (
+        main(
+            [
+                "--checkpoint",
+                str(source),
+                "--out",
+                str(tmp_path / "again.pt"),
+                "--steps",
+                "25",
+                "--copies",
+                "1",
+                "--cache",
+                str(tmp_path / "cache"),
+            ]
+        )
+        == 0
+    )
+    again = read_checkpoint(tmp_path / "again.pt")["state_dict"]
+    assert all(torch.allclose(again[k], after["state_dict"][k], atol=1e-6) for k in changed)
+
+
+def test_a_checkpoint_without_a_gate_is_refused(tmp_path):
+    source = tmp_path / "plain.pt"
+    init_checkpoint(source, "prfusion++", TINY, seed=0)
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", str(source), "--out", str(tmp_path / "x.pt")])
+    assert not np.any([p.name == "x.pt" for p in tmp_path.iterdir()])
+
+
+def test_a_config_composes_the_network_from_trained_checkpoints(tiny_town, tmp_path):
+    """`--config` with init_from: the fused model's weights from one checkpoint, the LiDAR-only block from a
+    points checkpoint (its descriptor, exactly), only the gate fitted."""
+    import json
+
+    fused, points = tmp_path / "fused.pt", tmp_path / "points.pt"
+    init_checkpoint(fused, "prfusion++", GATED, seed=3)
+    init_checkpoint(points, "points", TINY, seed=4)
+    config = tmp_path / "composed.json"
+    raw = {
+        **json.loads(json.dumps(GATED)),
+        "variant": "composed",
+        "head": "fusion",
+        "lidar_block": True,
+        "block_weights": {**GATED["block_weights"], "lidar": 1.0},
+    }
+    raw["training"] = {
+        **raw["training"],
+        "init_from": [str(fused), f"{points}|point_backbone.=lidar_backbone.,gem_3d.=gem_lidar."],
+    }
+    config.write_text(json.dumps(raw))
+    out = tmp_path / "composed.pt"
+    args = ["--config", str(config), "--out", str(out), "--steps", "25", "--copies", "1", "--threads", "1"]
+    assert main(args) == 0
+    composed = Embedder.load(out)
+    assert composed.config.descriptor_blocks == ("f_gfm", "2d", "3d", "cam", "lidar")
+    assert json.loads(out.with_suffix(".json").read_text())["composed_from"] == raw["training"]["init_from"]
+    image, pts = tiny_town.images[0], tiny_town.points[0]
+    desc = composed.embed([image], [pts], [tiny_town.calib])
+    lidar = desc[:, block_columns(composed.config)["lidar"]]
+    alone = Embedder.load(points).embed([image], [pts], [tiny_town.calib])
+    assert np.allclose(lidar / np.linalg.norm(lidar), alone, atol=1e-5)
+    no_lidar = composed.embed([image], [None], [tiny_town.calib])
+    assert np.all(no_lidar[:, block_columns(composed.config)["lidar"]] == 0)
+
+
+def test_a_composition_that_leaves_more_than_the_gate_untrained_is_refused(tmp_path):
+    import json
+
+    config = tmp_path / "half.json"
+    raw = {**json.loads(json.dumps(GATED)), "variant": "half", "lidar_block": True}
+    raw["block_weights"] = {**GATED["block_weights"], "lidar": 1.0}
+    fused = tmp_path / "fused.pt"
+    init_checkpoint(fused, "prfusion++", GATED, seed=3)
+    raw["training"] = {**raw["training"], "init_from": [str(fused)]}
+    config.write_text(json.dumps(raw))
+    with pytest.raises(SystemExit):
+        main(["--config", str(config), "--out", str(tmp_path / "x.pt")])
