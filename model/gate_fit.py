@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import hashlib
 import json
 import logging
@@ -74,8 +75,27 @@ def _embed_batch(model, batch) -> tuple[torch.Tensor, ...]:
     return _unit_blocks(model(batch), block_columns(model.config)), feats, has_image, has_points
 
 
-def embed_town(model, town: TownFrames, copies: int, rng: np.random.Generator) -> GateSet:
-    """The map frames clean, every query-run frame ``copies`` times through ``make_batch``'s augmentation."""
+def with_stale_images(town: TownFrames, idx: np.ndarray, share: float, rng: np.random.Generator):
+    """``town`` with a ``share`` of the frames ``idx`` showing the image of a frame at least 100 m away (a
+    stuck or swapped camera: wrong, with nothing in the image's statistics to say so), and which they are."""
+    stale = rng.random(len(idx)) < share
+    if not stale.any():
+        return town, stale
+    images = list(town.images)
+    for i in idx[stale]:
+        far = np.flatnonzero(np.linalg.norm(town.xy - town.xy[i], axis=1) > 100.0)
+        if len(far):
+            images[i] = town.images[int(rng.choice(far))]
+    return dataclasses.replace(town, images=images), stale
+
+
+def embed_town(
+    model, town: TownFrames, copies: int, rng: np.random.Generator, stale_camera: float = 0.0
+) -> GateSet:
+    """The map frames clean, every query-run frame ``copies`` times through ``make_batch``'s augmentation;
+    with ``stale_camera``, that share of the queries also shows another place's image (``with_stale_images``):
+    without it the fit learns to trust any camera its statistics call sound, and an unseen camera fault then
+    misleads it."""
     settings = model.config.training
     pre = model.preprocess_config
     calibrated = model.config.uses_calibration
@@ -93,7 +113,10 @@ def embed_town(model, town: TownFrames, copies: int, rng: np.random.Generator) -
             frames = [prepare_frame(town.images[i], town.points[i], calib, pre) for i in idx]
             batch, fault = collate(frames), torch.zeros(len(idx), 2, dtype=torch.bool)
         else:
-            batch, _, fault = make_batch(town, idx, pre, calibrated, settings, rng)
+            view, stale = with_stale_images(town, idx, stale_camera, rng) if stale_camera else (town, None)
+            batch, _, fault = make_batch(view, idx, pre, calibrated, settings, rng)
+            if stale is not None:
+                fault[:, 1] |= torch.from_numpy(stale)
         parts.append(_embed_batch(model, batch))
         xy.append(torch.from_numpy(town.xy[idx]))
         is_map.append(torch.full((len(idx),), clean))
@@ -239,6 +262,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--fault-weight", type=float, default=0.0, help="weight of the fault-target prior (default 0: none)"
     )
+    parser.add_argument(
+        "--stale-camera",
+        type=float,
+        default=0.0,
+        help="share of queries shown another place's image (default 0)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
@@ -251,7 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     settings = config.training
     source_sha = hashlib.sha256("".join(sha for _, sha in sources).encode()).hexdigest()
     cached = (
-        args.cache / f"{source_sha[:16]}-{AUGMENT_VERSION}-c{args.copies}-s{args.seed}.pt"
+        args.cache
+        / f"{source_sha[:16]}-{AUGMENT_VERSION}-c{args.copies}-s{args.seed}-st{args.stale_camera:g}.pt"
         if args.cache
         else None
     )
@@ -260,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         rng = np.random.default_rng([args.seed, 20])
         towns, val_town = load_towns(settings)  # the checkpoint's own training and validation towns
-        sets = [embed_town(model, town, args.copies, rng) for town in [*towns, val_town]]
+        sets = [embed_town(model, town, args.copies, rng, args.stale_camera) for town in [*towns, val_town]]
         if cached is not None:
             cached.parent.mkdir(parents=True, exist_ok=True)
             torch.save([vars(s) for s in sets], cached)
@@ -295,6 +325,7 @@ def main(argv: list[str] | None = None) -> int:
         "lr": args.lr,
         "temperature": args.temperature,
         "fault_weight": args.fault_weight,
+        "stale_camera": args.stale_camera,
         "fresh": args.fresh,
         "val_r1_before": round(before, 2),
         "history": history,

@@ -212,3 +212,18 @@ def test_a_composition_that_leaves_more_than_the_gate_untrained_is_refused(tmp_p
     config.write_text(json.dumps(raw))
     with pytest.raises(SystemExit):
         main(["--config", str(config), "--out", str(tmp_path / "x.pt")])
+
+
+def test_stale_images_come_from_another_place_and_are_labelled(tiny_town):
+    from model.gate_fit import with_stale_images
+
+    idx = np.arange(len(tiny_town))
+    view, stale = with_stale_images(tiny_town, idx, 0.5, np.random.default_rng(0))
+    assert stale.any() and not stale.all()
+    for i in idx:
+        same = view.images[i] is tiny_town.images[i]
+        far = np.linalg.norm(tiny_town.xy - tiny_town.xy[i], axis=1) > 100.0
+        assert same == (not stale[i] or not far.any())
+    assert view.points is tiny_town.points and tiny_town.images[0] is not None
+    untouched, none = with_stale_images(tiny_town, idx, 0.0, np.random.default_rng(0))
+    assert untouched is tiny_town and not none.any()
