@@ -31,6 +31,17 @@ def descriptor_dim(config: ModelConfig) -> int:
     return config.channels * len(config.descriptor_blocks)
 
 
+def _point_backbone(config: ModelConfig) -> PointBackbone:
+    pb = config.point_backbone
+    return PointBackbone(
+        config.channels,
+        point_width=pb.point_width,
+        voxel_width=pb.voxel_width,
+        knn=pb.knn,
+        message_layers=pb.message_layers,
+    )
+
+
 class PlaceNet(nn.Module):
     def __init__(self, config: ModelConfig):
         super().__init__()
@@ -49,14 +60,7 @@ class PlaceNet(nn.Module):
             self.gem_2d = GeM()
             self.fc_2d = nn.Linear(c, c) if config.descriptor_fc else nn.Identity()
         if config.uses_points:
-            pb = config.point_backbone
-            self.point_backbone = PointBackbone(
-                c,
-                point_width=pb.point_width,
-                voxel_width=pb.voxel_width,
-                knn=pb.knn,
-                message_layers=pb.message_layers,
-            )
+            self.point_backbone = _point_backbone(config)
             self.gem_3d = GeM()
             self.fc_3d = nn.Linear(c, c) if config.descriptor_fc else nn.Identity()
         self.gem_cam = self.fc_cam = self.block_gate = None
@@ -69,14 +73,7 @@ class PlaceNet(nn.Module):
         self.lidar_backbone = self.gem_lidar = None
         if config.lidar_block:
             # The LiDAR's own block: a second point backbone that fusion never touches (the points model's).
-            pb = config.point_backbone
-            self.lidar_backbone = PointBackbone(
-                c,
-                point_width=pb.point_width,
-                voxel_width=pb.voxel_width,
-                knn=pb.knn,
-                message_layers=pb.message_layers,
-            )
+            self.lidar_backbone = _point_backbone(config)
             self.gem_lidar = GeM()
         if config.block_gate:
             pre = self.preprocess_config
