@@ -25,7 +25,7 @@ import json
 import logging
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +41,7 @@ from model.gate import BlockGate, quality_features
 from model.network import block_columns
 from model.preprocess import prepare_frame
 from model.recall import recall_at_n
-from model.train import fault_targets, load_towns, make_batch, warm_start
+from model.train import fault_gate_loss, load_towns, make_batch, warm_start
 
 log = logging.getLogger("prfusion.model")
 CHUNK = 8  # frames per forward pass
@@ -134,9 +134,12 @@ def embed_town(
     )
 
 
-def gated_descriptors(gate: BlockGate, weights: torch.Tensor, s: GateSet) -> torch.Tensor:
-    """The descriptors PlaceNet would output with ``gate``: weighted, gated unit blocks, normalised."""
-    g = gate.weigh(s.feats, s.has_image, s.has_points)
+def gated_descriptors(
+    gate: BlockGate, weights: torch.Tensor, s: GateSet, g: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The descriptors PlaceNet would output with ``gate``: weighted, gated unit blocks, normalised (``g``:
+    the gate's multipliers of ``s`` when already computed)."""
+    g = gate.weigh(s.feats, s.has_image, s.has_points) if g is None else g
     return F.normalize((s.blocks * (weights[None, :] * g)[..., None]).flatten(1), dim=1)
 
 
@@ -148,15 +151,6 @@ def listwise_loss(desc: torch.Tensor, s: GateSet, positive_m: float, temperature
     keep = positive.any(dim=1)
     positive_mass = torch.logsumexp(logits.masked_fill(~positive, float("-inf")), dim=1)
     return (torch.logsumexp(logits, dim=1) - positive_mass)[keep].mean()
-
-
-def fault_loss(gate: BlockGate, s: GateSet, blocks: tuple[str, ...]) -> torch.Tensor:
-    """Binary cross-entropy of the gate against the training's fault targets (blocks a sensor's absence drops
-    have none)."""
-    g = gate.weigh(s.feats, s.has_image, s.has_points)
-    present = g.detach() > 0
-    target = fault_targets(blocks, s.faults)
-    return F.binary_cross_entropy(g[present] / 2, target[present] / 2)
 
 
 def recall_at_1(desc: torch.Tensor, s: GateSet, threshold_m: float = 25.0) -> float:
@@ -179,29 +173,29 @@ def fit(
     blocks: tuple[str, ...] = (),
 ) -> tuple[BlockGate, list[dict]]:
     """Full-batch Adam on the listwise loss over every training town, plus ``fault_weight`` times the
-    training's fault-target loss (``model.train.fault_targets``) as a prior; returns the gate of the step with
-    the best validation R@1 (ties: the later step) and the history."""
+    training's fault-target loss (``model.train.fault_gate_loss``) as a prior; returns the gate of the step
+    with the best validation R@1 (ties: the later step) and the history."""
     gate = copy.deepcopy(gate)
     optimizer = torch.optim.Adam(gate.parameters(), lr=lr)
     best, best_state, history = -1.0, copy.deepcopy(gate.state_dict()), []
     for step in tqdm(range(steps + 1), desc="gate fit", leave=False):
         if step:
             optimizer.zero_grad()
-            loss = torch.stack(
-                [
-                    listwise_loss(gated_descriptors(gate, weights, s), s, positive_m, temperature)
-                    + (fault_weight * fault_loss(gate, s, blocks) if fault_weight else 0.0)
-                    for s in train
-                ]
-            ).mean()
+            terms = []
+            for s in train:
+                g = gate.weigh(s.feats, s.has_image, s.has_points)
+                term = listwise_loss(gated_descriptors(gate, weights, s, g), s, positive_m, temperature)
+                if fault_weight:
+                    term = term + fault_weight * fault_gate_loss(g, blocks, s.faults)
+                terms.append(term)
+            loss = torch.stack(terms).mean()
             loss.backward()
             optimizer.step()
         if step % 25 == 0:
             with torch.no_grad():
-                val_r1 = recall_at_1(gated_descriptors(gate, weights, val), val)
-                val_loss = float(
-                    listwise_loss(gated_descriptors(gate, weights, val), val, positive_m, temperature)
-                )
+                val_desc = gated_descriptors(gate, weights, val)
+                val_r1 = recall_at_1(val_desc, val)
+                val_loss = float(listwise_loss(val_desc, val, positive_m, temperature))
             history.append({"step": step, "val_r1": round(val_r1, 2), "val_loss": round(val_loss, 4)})
             log.info("gate fit step %d: validation R@1 %.2f, loss %.4f", step, val_r1, val_loss)
             if val_r1 >= best:
@@ -332,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
         "embed_wall_s": round(embedded_s, 1),
         "wall_s": round(time.time() - started, 1),
     }
-    sha = save_checkpoint(args.out, model, replace(config), meta)
+    sha = save_checkpoint(args.out, model, config, meta)
     sidecar = {"variant": config.variant, "checkpoint_sha256": sha, "config": config.to_dict(), **meta}
     args.out.with_suffix(".json").write_text(json.dumps(sidecar, indent=2) + "\n")
     log.info(

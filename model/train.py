@@ -193,6 +193,14 @@ def fault_targets(blocks: tuple[str, ...], faults: torch.Tensor) -> torch.Tensor
     return target
 
 
+def fault_gate_loss(gate: torch.Tensor, blocks: tuple[str, ...], faults: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of B×blocks gate multipliers (0..2) against ``fault_targets``; a block dropped
+    for an absent sensor (multiplier 0) has no target."""
+    present = gate.detach() > 0
+    target = fault_targets(blocks, faults)
+    return torch.nn.functional.binary_cross_entropy(gate[present] / 2, target[present] / 2)
+
+
 def gate_loss(
     model: PlaceNet,
     batch,
@@ -210,8 +218,7 @@ def gate_loss(
     gate = model.block_gate(batch)
     present = gate.detach() > 0  # a block dropped for an absent sensor has no target
     if s.gate_target == "faults" and faults is not None:
-        target = fault_targets(model.config.descriptor_blocks, faults)
-        return torch.nn.functional.binary_cross_entropy(gate[present] / 2, target[present] / 2)
+        return fault_gate_loss(gate, model.config.descriptor_blocks, faults)
     columns = block_columns(model.config)
     margins = []
     for name in model.config.descriptor_blocks:
