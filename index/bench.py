@@ -491,7 +491,11 @@ def _measure_store(args, kind, store, index_type, add_s, queries, truth) -> Iter
     # grows with their number, which depends on how the map was enrolled
     segments = len(store._client.list_loaded_segments(store.collection)) if kind == "milvus" else None
     levels = args.milvus_consistency.split(",") if kind == "milvus" else [None]
-    floor = time_single_queries(lambda q: store.ping(), queries) if kind == "milvus" else None
+    floor = (
+        time_single_queries(lambda q: store._client.get_load_state(store.collection), queries)
+        if kind == "milvus"
+        else None
+    )
     enrolled_at = levels[0]  # the level the store was opened (and enrolled) at
     for level in levels:
         if level is not None:

@@ -665,13 +665,16 @@ class MilvusPlaceStore:
         }
 
     def ping(self) -> None:
-        """A cheap round trip to the server; StorageUnavailableError when it does not answer."""
+        """Whether the store serves reads now (two cheap round trips); StorageUnavailableError when not."""
         loaded = self._call("reach the server", self._client.get_load_state, self.collection)
         state = str(loaded.get("state", ""))
         if "NotLoad" in state:  # e.g. released by an operator: load it again rather than stay unready
             self._call("load the collection", self._client.load_collection, self.collection)
         elif "Loaded" not in state:
             raise StorageUnavailableError(f"Milvus collection {self.collection} is not loaded yet ({state})")
+        # "Loaded" comes from the coordinator; after a restart the query node can still be recovering and
+        # time reads out for a while, so readiness is a real (one-row) read, not the load state alone
+        self._query(self.collection, "", ["place_id"], limit=1)
 
     def close(self) -> None:
         self._closed = True
