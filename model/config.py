@@ -325,6 +325,9 @@ class ModelConfig(_Section):
     lidar_block: bool = False
     # True (needs block_weights): model/gate.py's sensor-quality gate scales each unit block per frame.
     block_gate: bool = False
+    # Which quality statistics the gate reads (model/gate.py FEATURE_SETS): 1, the first gate's 12; 2 adds
+    # three of how much of the image is without detail where a scene has detail (a blotch, a covered lens).
+    gate_features: int = 1
     lfm_window: tuple[int, int] = (1, 1)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
@@ -340,6 +343,8 @@ class ModelConfig(_Section):
                 raise ValueError(f"block_weights {weights} give every block weight 0")
         if (self.camera_block or self.lidar_block or self.block_gate) and self.head != "fusion":
             raise ValueError("camera_block, lidar_block and block_gate are for the fusion head")
+        if self.gate_features not in (1, 2):
+            raise ValueError(f"gate_features {self.gate_features} must be 1 or 2 (see model/gate.py)")
         if self.block_gate and self.block_weights is None:
             raise ValueError("block_gate needs block_weights (it scales the unit-normalised blocks)")
         if self.channels % self.attention.heads:
@@ -419,6 +424,7 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "camera_block": False,
     "lidar_block": False,
     "block_gate": False,
+    "gate_features": 1,
 }
 
 

@@ -37,7 +37,7 @@ from model.batch import collate, presence
 from model.checkpoint import build_model, file_sha256, read_checkpoint, save_checkpoint
 from model.config import ModelConfig, load_config
 from model.data import TownFrames
-from model.gate import BlockGate, quality_features
+from model.gate import FEATURE_SETS, QUALITY_FEATURES, BlockGate, quality_features
 from model.network import block_columns
 from model.preprocess import prepare_frame
 from model.recall import recall_at_n
@@ -262,6 +262,12 @@ def main(argv: list[str] | None = None) -> int:
         default=0.0,
         help="share of queries shown another place's image (default 0)",
     )
+    parser.add_argument(
+        "--gate-features",
+        type=int,
+        choices=sorted(FEATURE_SETS),
+        help="the quality statistics the gate reads (config gate_features); a change starts a fresh gate",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
@@ -275,7 +281,10 @@ def main(argv: list[str] | None = None) -> int:
     source_sha = hashlib.sha256("".join(sha for _, sha in sources).encode()).hexdigest()
     cached = (
         args.cache
-        / f"{source_sha[:16]}-{AUGMENT_VERSION}-c{args.copies}-s{args.seed}-st{args.stale_camera:g}.pt"
+        / (
+            f"{source_sha[:16]}-{AUGMENT_VERSION}-q{QUALITY_FEATURES}-c{args.copies}-s{args.seed}"
+            f"-st{args.stale_camera:g}.pt"
+        )
         if args.cache
         else None
     )
@@ -291,9 +300,17 @@ def main(argv: list[str] | None = None) -> int:
     train, val = sets[:-1], sets[-1]
     embedded_s = time.time() - started
     gate = model.block_gate
+    if args.gate_features is not None and args.gate_features != config.gate_features:
+        config = dataclasses.replace(config, gate_features=args.gate_features)
+        args.fresh = True  # the stored gate reads other statistics
     if args.fresh:
         torch.manual_seed(args.seed)
-        gate = BlockGate(config.descriptor_blocks, gate.max_range_m, gate.max_tokens)
+        gate = BlockGate(
+            config.descriptor_blocks,
+            gate.max_range_m,
+            gate.max_tokens,
+            features=FEATURE_SETS[config.gate_features],
+        )
     weights = torch.tensor([config.block_weights.get(name, 0.0) for name in config.descriptor_blocks])
     with torch.no_grad():
         before = recall_at_1(gated_descriptors(model.block_gate, weights, val), val)
@@ -309,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
         args.fault_weight,
         config.descriptor_blocks,
     )
-    model.block_gate.load_state_dict(fitted.state_dict())
+    model.block_gate = fitted
     meta["gate_fit"] = {
         "from": [path for path, _ in sources],
         "from_sha256": [sha for _, sha in sources],
@@ -321,6 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         "fault_weight": args.fault_weight,
         "stale_camera": args.stale_camera,
         "fresh": args.fresh,
+        "gate_features": config.gate_features,
         "val_r1_before": round(before, 2),
         "history": history,
         "embed_wall_s": round(embedded_s, 1),

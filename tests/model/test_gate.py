@@ -46,6 +46,7 @@ def test_camera_block_is_a_fourth_block():
         ("late-fusion", {"camera_block": True}, "fusion head"),
         ("points", {"lidar_block": True}, "fusion head"),
         ("image-gem", {"block_gate": True, "block_weights": {"2d": 1.0}}, "fusion head"),
+        ("prfusion++", {**GATED, "gate_features": 3}, "gate_features 3"),
     ],
 )
 def test_gate_and_camera_block_configs_are_checked(variant, overrides, message):
@@ -100,7 +101,8 @@ def test_quality_features_see_what_a_degraded_sensor_lost(frames, calib):
 
 
 def test_quality_features_see_a_blotch_and_jpeg_blocks(frames, calib):
-    """On a detailed image, a lens blotch leaves flat pixels and heavy JPEG 8x8 block edges."""
+    """On a detailed image, a lens blotch leaves flat pixels (of one dark colour, below the horizon too) and
+    heavy JPEG 8x8 block edges."""
     cfg = load_config("prfusion++", GATED).preprocess
     points = frames[0][1]
     rng = np.random.default_rng(1)
@@ -112,7 +114,10 @@ def test_quality_features_see_a_blotch_and_jpeg_blocks(frames, calib):
     flat, blocky = 8, 9
     assert feats[1, flat] > feats[0, flat] + 0.2
     assert feats[2, blocky] > feats[0, blocky] + 0.2
-    assert torch.all(feats[:, 10:] == 1)  # both sensors present
+    assert torch.all(feats[:, 10:12] == 1)  # both sensors present
+    constant, dark_flat, flat_cells_low = 12, 13, 14  # gate_features 2
+    for column in (constant, dark_flat, flat_cells_low):
+        assert feats[0, column] < 0.01 and feats[1, column] > 0.3
 
 
 def test_gated_descriptors_do_not_depend_on_the_batch(frames, calib):
@@ -169,3 +174,35 @@ def test_gate_loss_pulls_the_gate_towards_the_block_that_separates_places(calib)
     with torch.no_grad():
         gate = model.block_gate(batch)
     assert torch.all(gate[:, blocks.index("cam")] > gate[:, blocks.index("3d")])
+
+
+def test_gate_features_2_reads_the_three_detail_statistics_too(frames, calib):
+    """A gate_features 2 gate has 15 inputs and answers to the last three; a version-1 gate ignores them (so
+    checkpoints stored before the setting existed keep their descriptors)."""
+    images, points = [f[0] for f in frames], [f[1] for f in frames]
+    for version, inputs in ((1, 12), (2, 15)):
+        model = _embedder({**GATED, "gate_features": version}).model
+        gate = model.block_gate
+        assert gate.mlp[0].in_features == inputs
+        torch.nn.init.normal_(gate.mlp[2].weight)  # a gate that is not the identity
+        feats = quality_features(
+            _batch(list(zip(images, points, strict=True)), calib, model.preprocess_config),
+            model.preprocess_config.max_range_m,
+            model.preprocess_config.max_tokens_3d,
+        )
+        moved = feats.clone()
+        moved[:, 12:] += 1.0
+        with torch.no_grad():
+            same = torch.equal(
+                gate.weigh(feats, *[torch.ones(3, dtype=torch.bool)] * 2),
+                gate.weigh(moved, *[torch.ones(3, dtype=torch.bool)] * 2),
+            )
+        assert same == (version == 1)
+
+
+def test_a_stored_config_without_gate_features_reads_the_first_set():
+    from model.config import ModelConfig
+
+    stored = load_config("prfusion++", GATED).to_dict()
+    del stored["gate_features"]
+    assert ModelConfig.from_stored(stored).gate_features == 1

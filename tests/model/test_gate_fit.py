@@ -146,6 +146,8 @@ def test_the_command_refits_the_gate_and_nothing_else(tiny_town, tmp_path):
                 "25",
                 "--copies",
                 "1",
+                "--threads",
+                "1",
                 "--cache",
                 str(tmp_path / "cache"),
             ]
