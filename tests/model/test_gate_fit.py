@@ -12,7 +12,7 @@ from model.checkpoint import build_model, init_checkpoint, read_checkpoint
 from model.config import load_config
 from model.data import TownFrames
 from model.embedder import Embedder
-from model.gate import QUALITY_FEATURES, BlockGate
+from model.gate import FEATURE_SETS, QUALITY_FEATURES, BlockGate
 from model.gate_fit import GateSet, _embed_batch, fit, gated_descriptors, listwise_loss, main
 from model.network import block_columns
 from model.preprocess import prepare_frame
@@ -156,6 +156,21 @@ def test_the_command_refits_the_gate_and_nothing_else(tiny_town, tmp_path):
     )
     again = read_checkpoint(tmp_path / "again.pt")["state_dict"]
     assert all(torch.allclose(again[k], after["state_dict"][k], atol=1e-6) for k in changed)
+
+
+def test_the_command_refits_a_fresh_gate_on_the_second_feature_set(tiny_town, tmp_path):
+    """--gate-features 2: the gate is rebuilt on the 15 statistics and the checkpoint records it, so the
+    service builds the same gate when it loads the file."""
+    source, out = tmp_path / "gated.pt", tmp_path / "refit2.pt"
+    init_checkpoint(source, "prfusion++", GATED, seed=3)
+    argv = ["--checkpoint", str(source), "--out", str(out), "--steps", "25", "--copies", "1"]
+    assert main([*argv, "--threads", "1", "--gate-features", "2"]) == 0
+    after = read_checkpoint(out)
+    assert after["config"].gate_features == 2
+    assert after["meta"]["gate_fit"]["gate_features"] == 2 and after["meta"]["gate_fit"]["fresh"]
+    assert after["state_dict"]["block_gate.mlp.0.weight"].shape[1] == FEATURE_SETS[2]
+    embedder = Embedder.load(out)
+    assert embedder.model.block_gate.features == FEATURE_SETS[2]
 
 
 def test_a_checkpoint_without_a_gate_is_refused(tmp_path):
