@@ -89,8 +89,8 @@ def degrade_points(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 def degrade_image(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A camera in bad conditions: one to three of underexposure (gain 0.12-0.5, gamma 1.2-2), defocus blur
-    (sigma 1.5-4 px at 320 px width) and a dirt blotch (radius 10-45 % of the width, its edge anywhere from
-    a soft fade over the radius to a hard rim, as dried mud leaves it)."""
+    (sigma 1.5-4 px at 320 px width) and a dirt blotch (radius 10-45 % of the width, opaque or letting up to
+    40 % through, its edge anywhere from a soft fade over the radius to a hard rim, as dried mud leaves it)."""
     img = np.asarray(image).astype(np.float32)
     chosen = [name for name in IMAGE_DEGRADATIONS if rng.random() < 0.5]
     if not chosen:
@@ -103,7 +103,9 @@ def degrade_image(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     if "blotch" in chosen:
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         cx, cy, radius = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(0.1, 0.45) * w
-        opacity, fade = rng.uniform(0.7, 1.0), rng.uniform(0.05, 1.0)  # fade: edge width / radius
+        # Half the blotches are opaque (dried mud hides what is behind it), the rest let 0-40 % through.
+        opacity = 1.0 if rng.random() < 0.5 else rng.uniform(0.6, 1.0)
+        fade = rng.uniform(0.05, 1.0)  # edge width / radius
         edge = (1.0 - np.hypot(xx - cx, yy - cy) / radius) / fade + 0.5
         alpha = np.clip(edge, 0.0, 1.0)[..., None] * opacity
         dirt = np.array([70.0, 55.0, 40.0], np.float32) * rng.uniform(0.3, 1.0)

@@ -45,7 +45,7 @@ from model.train import fault_gate_loss, load_towns, make_batch, warm_start
 
 log = logging.getLogger("prfusion.model")
 CHUNK = 8  # frames per forward pass
-AUGMENT_VERSION = "a2"  # part of the cache key: bump when model.augment changes what a query is
+AUGMENT_VERSION = "a3"  # part of the cache key: bump when model.augment changes what a query is
 
 
 @dataclass

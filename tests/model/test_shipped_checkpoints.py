@@ -20,6 +20,7 @@ EXPECTED_DIM = {
     "prfusion": 384,
     "prfusion++": 384,
     "prfusion++-robust": 512,
+    "prfusion++-robust-lidar": 640,
 }
 
 
