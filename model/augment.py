@@ -89,8 +89,9 @@ def degrade_points(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 def degrade_image(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """A camera in bad conditions: one to three of underexposure (gain 0.12-0.5, gamma 1.2-2), defocus blur
-    (sigma 1.5-4 px at 320 px width) and a dirt blotch (radius 10-45 % of the width, opaque or letting up to
-    40 % through, its edge anywhere from a soft fade over the radius to a hard rim, as dried mud leaves it)."""
+    (sigma 1.5-4 px at 320 px width) and a dirt blotch (radius 10-45 % of the width, opaque or letting up
+    to 40 % through, its edge anywhere from a soft fade over the radius to a hard rim, as dried mud leaves
+    it)."""
     img = np.asarray(image).astype(np.float32)
     chosen = [name for name in IMAGE_DEGRADATIONS if rng.random() < 0.5]
     if not chosen:
