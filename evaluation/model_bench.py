@@ -26,6 +26,15 @@ from model.config import VARIANTS
 PAPER_A100_FPS = {"late-fusion": 95.0, "prfusion": 65.0, "prfusion++": 40.0}
 
 
+def machine_line() -> str:
+    """What the figures ran on, with torch's CPU capability: AVX2 and AVX-512(-BF16) hosts of the same core
+    count differ by up to 10x with bf16 (docs/BENCHMARKS.md)."""
+    import torch
+
+    capability = torch.backends.cpu.get_cpu_capability()
+    return f"{platform.machine()}, {mp.cpu_count()} CPU cores ({capability}), no GPU used"
+
+
 def synthetic_frames(n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
     rng = np.random.default_rng(seed)
     frames = []
@@ -252,7 +261,7 @@ def main(args: argparse.Namespace) -> int:
     report = {
         "bench": "model",
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
-        "machine": f"{platform.machine()}, {mp.cpu_count()} CPU cores, no GPU used",
+        "machine": machine_line(),
         "torch_threads": args.threads,
         "load_average_1m_before": round(load_before, 2),
         "load_average_1m_after": round(os.getloadavg()[0], 2),
@@ -293,7 +302,7 @@ def _runtime_main(args: argparse.Namespace, variants, frames, dataset, load_befo
     report = {
         "bench": "model-runtime",
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
-        "machine": f"{platform.machine()}, {mp.cpu_count()} CPU cores, no GPU used",
+        "machine": machine_line(),
         "load_average_1m_before": round(load_before, 2),
         "load_average_1m_after": round(os.getloadavg()[0], 2),
         "frames": str(dataset) if dataset else "synthetic 320x240 + 30k points",
