@@ -111,13 +111,13 @@ class BlockGate(nn.Module):
         max_range_m: float,
         max_tokens: int,
         hidden: int = 32,
-        features: int = FEATURE_SETS[1],
+        gate_features: int = 1,
     ):
         super().__init__()
         self.max_range_m = max_range_m
         self.max_tokens = max_tokens
-        self.features = features
-        self.mlp = nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, len(blocks)))
+        self.features = FEATURE_SETS[gate_features]  # how many of quality_features' columns it reads
+        self.mlp = nn.Sequential(nn.Linear(self.features, hidden), nn.ReLU(), nn.Linear(hidden, len(blocks)))
         nn.init.zeros_(self.mlp[2].weight)
         nn.init.zeros_(self.mlp[2].bias)
         # A block built from one sensor only is dropped when the frame lacks that sensor.

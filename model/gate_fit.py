@@ -309,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
             config.descriptor_blocks,
             gate.max_range_m,
             gate.max_tokens,
-            features=FEATURE_SETS[config.gate_features],
+            gate_features=config.gate_features,
         )
     weights = torch.tensor([config.block_weights.get(name, 0.0) for name in config.descriptor_blocks])
     with torch.no_grad():

@@ -16,7 +16,7 @@ from model.batch import Batch, presence
 from model.config import ModelConfig
 from model.efficientnet import PretrainedImageBackbone
 from model.fusion import GlobalFusion, LocalFusion, NeuralDiffusion
-from model.gate import FEATURE_SETS, BlockGate
+from model.gate import BlockGate
 from model.layers import GeM
 from model.preprocess import PreprocessConfig
 
@@ -81,7 +81,7 @@ class PlaceNet(nn.Module):
                 config.descriptor_blocks,
                 pre.max_range_m,
                 pre.max_tokens_3d,
-                features=FEATURE_SETS[config.gate_features],
+                gate_features=config.gate_features,
             )
         self.missing_2d = self.missing_3d = None
         if self.head == "fusion" and config.missing_sensor_path:
