@@ -31,6 +31,8 @@ class Batch:
     # token stands in). None: every frame has both (the exported ONNX graph's inputs have no such flags).
     has_image: torch.Tensor | None = None
     has_points: torch.Tensor | None = None
+    # B bool: True for map (enrolment) frames, which a gate_queries_only model does not gate. None: queries.
+    is_map: torch.Tensor | None = None
 
     @property
     def size(self) -> int:

@@ -323,6 +323,15 @@ class ModelConfig(_Section):
     # descriptor keeps a LiDAR-only view as good as the points model's that a degraded camera cannot spoil
     # (the fused "3d" block carries the image too). Warm-started from points.pt (docs/MODEL.md).
     lidar_block: bool = False
+    # True (fusion head): a last block "image" from a second image backbone of its own, never fused, so the
+    # descriptor keeps a camera-only view as good as the image-gem-lite0 model's that a degraded LiDAR cannot
+    # spoil (the fused blocks carry the LiDAR, and "cam" shares their fine-tuned backbone). Warm-started
+    # from image-gem-lite0.pt (docs/MODEL.md).
+    image_block: bool = False
+    # True (needs block_gate): only queries are gated; a map frame (``Batch.is_map``: enrolment) takes the
+    # fixed block_weights. Why: the final normalisation turns per-frame map multipliers into per-place
+    # score scales that drown the small blocks a degraded query should rank by (docs/MODEL.md).
+    gate_queries_only: bool = False
     # True (needs block_weights): model/gate.py's sensor-quality gate scales each unit block per frame.
     block_gate: bool = False
     # Which quality statistics the gate reads (model/gate.py FEATURE_SETS): 1, the first gate's 12; 2 adds
@@ -341,8 +350,13 @@ class ModelConfig(_Section):
                 raise ValueError(f"block_weights {weights} must map some of {names} to weights >= 0")
             if not any(weights.get(n, 0) > 0 for n in names):
                 raise ValueError(f"block_weights {weights} give every block weight 0")
-        if (self.camera_block or self.lidar_block or self.block_gate) and self.head != "fusion":
-            raise ValueError("camera_block, lidar_block and block_gate are for the fusion head")
+        own_blocks = self.camera_block or self.lidar_block or self.image_block
+        if (own_blocks or self.block_gate) and self.head != "fusion":
+            raise ValueError("camera_block, lidar_block, image_block and block_gate are for the fusion head")
+        if self.image_block and self.image_backbone_kind != "efficientnet-lite0":
+            raise ValueError("image_block is an EfficientNet-Lite0 backbone: image_backbone_kind must match")
+        if self.gate_queries_only and not self.block_gate:
+            raise ValueError("gate_queries_only needs block_gate")
         if self.gate_features not in (1, 2):
             raise ValueError(f"gate_features {self.gate_features} must be 1 or 2 (see model/gate.py)")
         if self.block_gate and self.block_weights is None:
@@ -379,6 +393,7 @@ class ModelConfig(_Section):
         if self.head == "fusion":
             blocks = (*blocks, "cam") if self.camera_block else blocks
             blocks = (*blocks, "lidar") if self.lidar_block else blocks
+            blocks = (*blocks, "image") if self.image_block else blocks
         return blocks
 
     @property
@@ -423,6 +438,8 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "missing_sensor_path": False,
     "camera_block": False,
     "lidar_block": False,
+    "image_block": False,
+    "gate_queries_only": False,
     "block_gate": False,
     "gate_features": 1,
 }

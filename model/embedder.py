@@ -6,6 +6,7 @@ micro-batches internally, so any number of frames can be passed.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Sequence
 from pathlib import Path
@@ -79,6 +80,9 @@ class Embedder:
         self._uses_points = config.uses_points
         # The sensor sets it answers from, the full set first (ModelConfig.sensor_sets).
         self.sensor_sets: tuple[tuple[str, ...], ...] = config.sensor_sets
+        # True: a map (enrolment) frame gets another descriptor than the same frame as a query (config
+        # gate_queries_only), so callers must say which a frame is (``is_map``).
+        self.map_frames_differ: bool = bool(config.block_gate and config.gate_queries_only)
 
     @classmethod
     def load(
@@ -114,15 +118,21 @@ class Embedder:
         return tuple(name for name in sent if reads[name])
 
     def prepare(
-        self, image: np.ndarray | None, points: np.ndarray | None, calib: Calibration | None
+        self,
+        image: np.ndarray | None,
+        points: np.ndarray | None,
+        calib: Calibration | None,
+        is_map: bool = False,
     ) -> PreparedFrame:
         """Shared preprocessing of one frame; unused modalities are replaced by a blank stand-in, and a
-        missing sensor (None) is flagged for the network (``sensors_used`` says whether it can answer)."""
+        missing sensor (None) is flagged for the network (``sensors_used`` says whether it can answer).
+        ``is_map``: an enrolment frame, which a ``map_frames_differ`` model describes ungated."""
         self.sensors_used(image is not None, points is not None)
         image = image if self._uses_images else _BLANK_IMAGE
         points = points if self._uses_points else _NO_POINTS
         calib = calib if self.uses_calibration else None
-        return prepare_frame(image, points, calib, self.preprocess_config)
+        frame = prepare_frame(image, points, calib, self.preprocess_config)
+        return dataclasses.replace(frame, is_map=True) if is_map else frame
 
     @torch.inference_mode()
     def embed_prepared(self, frames: Sequence[PreparedFrame]) -> np.ndarray:
@@ -143,16 +153,23 @@ class Embedder:
         images: Sequence[np.ndarray | None],
         points: Sequence[np.ndarray | None],
         calibs: Sequence[Calibration | None],
+        is_map: bool | Sequence[bool] = False,
     ) -> np.ndarray:
         """(B, descriptor_dim) float32 descriptors. images: H×W×3 uint8 RGB; points: N×3/N×4 in the
         LiDAR frame; calibs: each frame's rig or None (LFM skipped for that frame). An image or a scan may
-        be None (that sensor missing) where ``sensor_sets`` allows it."""
+        be None (that sensor missing) where ``sensor_sets`` allows it. ``is_map``: enrolment frames (one
+        flag for all, or one per frame), described as the map is when ``map_frames_differ``."""
         if not (len(images) == len(points) == len(calibs)):
             raise ValueError(
                 f"embed needs as many images, point clouds and calibrations; got "
                 f"{len(images)}, {len(points)}, {len(calibs)}"
             )
-        prepared = [self.prepare(i, p, c) for i, p, c in zip(images, points, calibs, strict=True)]
+        flags = [is_map] * len(images) if isinstance(is_map, bool) else list(is_map)
+        if len(flags) != len(images):
+            raise ValueError(f"embed got {len(flags)} is_map flags for {len(images)} frames")
+        prepared = [
+            self.prepare(i, p, c, m) for i, p, c, m in zip(images, points, calibs, flags, strict=True)
+        ]
         return self.embed_prepared(prepared)
 
 

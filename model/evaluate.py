@@ -53,11 +53,14 @@ def query_frame(image: np.ndarray, points: np.ndarray, mode: str, index: int):
     return image, pts[keep & ~((azimuth >= 0) & (azimuth < 90))]
 
 
-def embed_run(embedder: Embedder, run, use_calib: bool, mode: str = "clean") -> tuple[np.ndarray, np.ndarray]:
+def embed_run(
+    embedder: Embedder, run, use_calib: bool, mode: str = "clean", is_map: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """A run's descriptors (``is_map``: as the map, the database run) and its positions."""
     prepared = []
     for i, frame in enumerate(tqdm(run, desc=f"{embedder.variant} {run.name}", leave=False)):
         image, points = query_frame(frame.image, frame.points, mode, i)
-        prepared.append(embedder.prepare(image, points, run.calib if use_calib else None))
+        prepared.append(embedder.prepare(image, points, run.calib if use_calib else None, is_map))
     return embedder.embed_prepared(prepared), run.poses[:, :2]
 
 
@@ -99,7 +102,7 @@ def embed_town(
     embedder: Embedder, dataset: Dataset, use_calib: bool = True, mode: str = "clean"
 ) -> TownEmbeddings:
     """``mode``: what the query frames are given (``QUERY_MODES``)."""
-    db_desc, db_xy = embed_run(embedder, dataset.database_runs[0], use_calib)
+    db_desc, db_xy = embed_run(embedder, dataset.database_runs[0], use_calib, is_map=True)
     queries = [
         QueryEmbeddings(
             run.name, run.condition, list(run.frame_ids), *embed_run(embedder, run, use_calib, mode)

@@ -26,7 +26,7 @@ FAR_M = 20.0  # tokens beyond this horizontal range count as "far" coverage
 QUALITY_FEATURES = 15  # what quality_features computes; a gate reads the first FEATURE_SETS[version]
 FEATURE_SETS = {1: 12, 2: 15}  # config gate_features -> how many; 1 is the first shipped gate's set
 # The sensors each descriptor block is built from; a block not named (f_GFM, the fused 2D) needs both.
-BLOCK_SENSORS = {"3d": ("lidar",), "cam": ("camera",), "lidar": ("lidar",)}
+BLOCK_SENSORS = {"3d": ("lidar",), "cam": ("camera",), "lidar": ("lidar",), "image": ("camera",)}
 
 
 def block_sensors(name: str) -> tuple[str, ...]:
@@ -134,7 +134,15 @@ class BlockGate(nn.Module):
         """B×blocks multipliers from precomputed ``quality_features``: what `model.gate_fit` fits the gate
         through without running the network again."""
         weights = 2.0 * torch.sigmoid(self.mlp(feats[:, : self.features]))
-        dropped = (self.needs_image[None, :] & ~has_image[:, None]) | (
+        return weights.masked_fill(self.dropped(has_image, has_points), 0.0)
+
+    def dropped(self, has_image: torch.Tensor, has_points: torch.Tensor) -> torch.Tensor:
+        """B×blocks: True where the frame lacks the one sensor a block is built from."""
+        return (self.needs_image[None, :] & ~has_image[:, None]) | (
             self.needs_points[None, :] & ~has_points[:, None]
         )
-        return weights.masked_fill(dropped, 0.0)
+
+    def fixed(self, has_image: torch.Tensor, has_points: torch.Tensor) -> torch.Tensor:
+        """The multipliers of a frame that is not gated (a map frame under gate_queries_only): 1, and 0 for
+        a block whose sensor the frame lacks."""
+        return (~self.dropped(has_image, has_points)).float()

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from model.batch import collate, presence
 from model.checkpoint import build_model, file_sha256, read_checkpoint, save_checkpoint
-from model.config import ModelConfig, load_config
+from model.config import ModelConfig, TrainingConfig, load_config
 from model.data import TownFrames
 from model.gate import FEATURE_SETS, QUALITY_FEATURES, BlockGate, quality_features
 from model.network import block_columns
@@ -135,11 +135,18 @@ def embed_town(
 
 
 def gated_descriptors(
-    gate: BlockGate, weights: torch.Tensor, s: GateSet, g: torch.Tensor | None = None
+    gate: BlockGate,
+    weights: torch.Tensor,
+    s: GateSet,
+    g: torch.Tensor | None = None,
+    queries_only: bool = False,
 ) -> torch.Tensor:
     """The descriptors PlaceNet would output with ``gate``: weighted, gated unit blocks, normalised (``g``:
-    the gate's multipliers of ``s`` when already computed)."""
+    the gate's multipliers of ``s`` when already computed; ``queries_only``: config gate_queries_only, the
+    map frames ungated)."""
     g = gate.weigh(s.feats, s.has_image, s.has_points) if g is None else g
+    if queries_only:
+        g = torch.where(s.is_map[:, None], gate.fixed(s.has_image, s.has_points), g)
     return F.normalize((s.blocks * (weights[None, :] * g)[..., None]).flatten(1), dim=1)
 
 
@@ -171,6 +178,7 @@ def fit(
     temperature: float,
     fault_weight: float = 0.0,
     blocks: tuple[str, ...] = (),
+    queries_only: bool = False,
 ) -> tuple[BlockGate, list[dict]]:
     """Full-batch Adam on the listwise loss over every training town, plus ``fault_weight`` times the
     training's fault-target loss (``model.train.fault_gate_loss``) as a prior; returns the gate of the step
@@ -184,7 +192,8 @@ def fit(
             terms = []
             for s in train:
                 g = gate.weigh(s.feats, s.has_image, s.has_points)
-                term = listwise_loss(gated_descriptors(gate, weights, s, g), s, positive_m, temperature)
+                desc = gated_descriptors(gate, weights, s, g, queries_only)
+                term = listwise_loss(desc, s, positive_m, temperature)
                 if fault_weight:
                     term = term + fault_weight * fault_gate_loss(g, blocks, s.faults)
                 terms.append(term)
@@ -193,7 +202,7 @@ def fit(
             optimizer.step()
         if step % 25 == 0:
             with torch.no_grad():
-                val_desc = gated_descriptors(gate, weights, val)
+                val_desc = gated_descriptors(gate, weights, val, queries_only=queries_only)
                 val_r1 = recall_at_1(val_desc, val)
                 val_loss = float(listwise_loss(val_desc, val, positive_m, temperature))
             history.append({"step": step, "val_r1": round(val_r1, 2), "val_loss": round(val_loss, 4)})
@@ -202,6 +211,23 @@ def fit(
                 best, best_state = val_r1, copy.deepcopy(gate.state_dict())
     gate.load_state_dict(best_state)
     return gate, history
+
+
+def fit_towns(settings: TrainingConfig, towns: str | None, val_town: int | None) -> TrainingConfig:
+    """The towns to fit on: the checkpoint's own training and validation towns, or the SynthTown seeds
+    given. Fitting on the training towns teaches the gate how the blocks behave on places the network
+    memorised; towns it never saw show how they behave on new ones (docs/MODEL.md § "Block gate")."""
+    changes: dict = {}
+    if towns:
+        changes.update(train_seeds=tuple(int(seed) for seed in towns.split(",")), train_data=())
+    if val_town is not None:
+        changes.update(val_seed=val_town, val_data=None)
+    return dataclasses.replace(settings, **changes) if changes else settings
+
+
+def _towns_digest(settings: TrainingConfig) -> str:
+    seeds = ",".join(str(s) for s in (*settings.train_seeds, "v", settings.val_seed))
+    return hashlib.sha256(f"{seeds}-f{settings.frames}-{settings.val_frames}".encode()).hexdigest()[:8]
 
 
 def _source_model(args, parser) -> tuple[torch.nn.Module, ModelConfig, dict, list[tuple[str, str]]]:
@@ -268,6 +294,14 @@ def main(argv: list[str] | None = None) -> int:
         choices=sorted(FEATURE_SETS),
         help="the quality statistics the gate reads (config gate_features); a change starts a fresh gate",
     )
+    parser.add_argument(
+        "--towns",
+        help="SynthTown seeds (comma-separated) to fit on instead of the network's own training towns: towns "
+        "the network never saw, so the gate learns how its blocks behave on new places",
+    )
+    parser.add_argument(
+        "--val-town", type=int, help="the SynthTown seed that picks the step (default: the training's)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument(
@@ -277,13 +311,14 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     started = time.time()
     model, config, meta, sources = _source_model(args, parser)
-    settings = config.training
+    settings = fit_towns(config.training, args.towns, args.val_town)
     source_sha = hashlib.sha256("".join(sha for _, sha in sources).encode()).hexdigest()
+    towns_key = "" if settings == config.training else "-t" + _towns_digest(settings)
     cached = (
         args.cache
         / (
             f"{source_sha[:16]}-{AUGMENT_VERSION}-q{QUALITY_FEATURES}-c{args.copies}-s{args.seed}"
-            f"-st{args.stale_camera:g}.pt"
+            f"-st{args.stale_camera:g}{towns_key}.pt"
         )
         if args.cache
         else None
@@ -292,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
         sets = [GateSet(**d) for d in torch.load(cached, weights_only=True)]
     else:
         rng = np.random.default_rng([args.seed, 20])
-        towns, val_town = load_towns(settings)  # the checkpoint's own training and validation towns
+        towns, val_town = load_towns(settings)
         sets = [embed_town(model, town, args.copies, rng, args.stale_camera) for town in [*towns, val_town]]
         if cached is not None:
             cached.parent.mkdir(parents=True, exist_ok=True)
@@ -313,7 +348,9 @@ def main(argv: list[str] | None = None) -> int:
         )
     weights = torch.tensor([config.block_weights.get(name, 0.0) for name in config.descriptor_blocks])
     with torch.no_grad():
-        before = recall_at_1(gated_descriptors(model.block_gate, weights, val), val)
+        before = recall_at_1(
+            gated_descriptors(model.block_gate, weights, val, queries_only=config.gate_queries_only), val
+        )
     fitted, history = fit(
         gate,
         weights,
@@ -325,6 +362,7 @@ def main(argv: list[str] | None = None) -> int:
         args.temperature,
         args.fault_weight,
         config.descriptor_blocks,
+        config.gate_queries_only,
     )
     model.block_gate = fitted
     meta["gate_fit"] = {
@@ -339,6 +377,8 @@ def main(argv: list[str] | None = None) -> int:
         "stale_camera": args.stale_camera,
         "fresh": args.fresh,
         "gate_features": config.gate_features,
+        "towns": list(settings.train_seeds),
+        "val_town": settings.val_seed,
         "val_r1_before": round(before, 2),
         "history": history,
         "embed_wall_s": round(embedded_s, 1),

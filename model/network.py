@@ -75,6 +75,11 @@ class PlaceNet(nn.Module):
             # The LiDAR's own block: a second point backbone that fusion never touches (the points model's).
             self.lidar_backbone = _point_backbone(config)
             self.gem_lidar = GeM()
+        self.image_expert = self.gem_image = None
+        if config.image_block:
+            # The camera's own block: a second image backbone that fusion never touches (image-gem-lite0's).
+            self.image_expert = PretrainedImageBackbone(c, config.image_cut_stride, grid)
+            self.gem_image = GeM()
         if config.block_gate:
             pre = self.preprocess_config
             self.block_gate = BlockGate(
@@ -161,6 +166,9 @@ class PlaceNet(nn.Module):
         if self.lidar_backbone is not None and self.gem_lidar is not None:
             lidar = self.gem_lidar(self.lidar_backbone(batch), mask)
             parts.append(torch.where(presence(batch)[1][:, None], lidar, torch.zeros_like(lidar)))
+        if self.image_expert is not None and self.gem_image is not None:
+            image = self.gem_image(self.image_expert(batch.images)[0])
+            parts.append(torch.where(presence(batch)[0][:, None], image, torch.zeros_like(image)))
         if self.head == "late" and (batch.has_image is not None or batch.has_points is not None):
             # A missing sensor's block is zero, so the (normalised) descriptor is the present block alone,
             # unit length like any other: docs/MODEL.md § "Queries with one sensor missing".
@@ -175,6 +183,8 @@ class PlaceNet(nn.Module):
             ]
         if self.block_gate is not None:
             gate = self.block_gate(batch)
+            if self.config.gate_queries_only and batch.is_map is not None:
+                gate = torch.where(batch.is_map[:, None], self.block_gate.fixed(*presence(batch)), gate)
             parts = [part * gate[:, b : b + 1] for b, part in enumerate(parts)]
         descriptor = torch.cat(parts, dim=1)
         if self.config.normalize_descriptor:

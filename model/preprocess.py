@@ -65,6 +65,8 @@ class PreparedFrame:
     # False: that sensor is missing; the arrays are zero stand-ins the network replaces or ignores.
     has_image: bool = True
     has_points: bool = True
+    # True: a map (enrolment) frame; a model with config gate_queries_only gates only queries.
+    is_map: bool = False
 
 
 def preprocess_image(image: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
@@ -344,4 +346,5 @@ def collate_arrays(frames: Sequence[PreparedFrame]) -> dict[str, np.ndarray]:
         "has_calib": np.array([f.has_calib for f in frames], dtype=bool),
         "has_image": np.array([f.has_image for f in frames], dtype=bool),
         "has_points": np.array([f.has_points for f in frames], dtype=bool),
+        "is_map": np.array([f.is_map for f in frames], dtype=bool),
     }

@@ -138,9 +138,12 @@ def town_recall(model: PlaceNet, town: TownFrames, calibrated: bool) -> dict:
     """R@1 per query run against the database run (25 m), and their mean (AR@1). The frames are embedded
     the way the service and `model.evaluate` embed them (`Embedder`, which puts the model in eval mode)."""
     embedder = Embedder(model, model.config, checkpoint_sha256="in-training")
-    desc = embedder.embed(town.images, town.points, [town.calib if calibrated else None] * len(town))
     db = next(r for r, role in enumerate(town.run_roles) if role == "database")
     db_idx = town.frames_of_run(db)
+    is_map = np.zeros(len(town), dtype=bool)
+    is_map[db_idx] = True
+    calibs = [town.calib if calibrated else None] * len(town)
+    desc = embedder.embed(town.images, town.points, calibs, is_map=is_map.tolist())
     per_run = {}
     for r, role in enumerate(town.run_roles):
         if role != "query":

@@ -79,7 +79,8 @@ async def enroll(state: ServiceState, inputs: list[EnrollInput], replace: bool =
     pending = [i for i, result in enumerate(results) if result is None]
     if pending:
         descriptors = await state.inference.embed_many(
-            [(inputs[i].frame.image, inputs[i].frame.points, choices[i].calib) for i in pending]
+            [(inputs[i].frame.image, inputs[i].frame.points, choices[i].calib) for i in pending],
+            is_map=True,
         )
         for i, descriptor in zip(pending, descriptors, strict=True):
             if not np.all(np.isfinite(descriptor)):

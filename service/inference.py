@@ -37,7 +37,7 @@ log = logging.getLogger("prfusion.service")
 
 @dataclass
 class EmbedItem:
-    frame: Any  # (image, points, calib), or what ``prepare`` made of it
+    frame: Any  # (image, points, calib[, is_map]), or what ``prepare`` made of it
     future: Future = field(default_factory=Future)
 
 
@@ -57,7 +57,11 @@ class InferenceQueue:
         embed_prepared: Callable[[Sequence[Any]], np.ndarray] | None = None,
         prepare_executor: Executor | None = None,
         runners: Sequence[Callable[[Sequence[Any]], np.ndarray]] | None = None,
+        map_frames_differ: bool = False,
     ) -> None:
+        """``map_frames_differ``: the model describes a map (enrolment) frame otherwise than a query
+        (model.embedder.Embedder.map_frames_differ), so each frame carries its ``is_map`` flag to
+        ``embed`` / ``prepare`` (a raw frame as a fourth element); otherwise the flag is dropped here."""
         if max_batch < 1 or workers < 1:
             raise ValueError("max_batch and workers must be at least 1")
         if (prepare is None) != (embed_prepared is None):
@@ -69,7 +73,10 @@ class InferenceQueue:
         if runners is None:
 
             def embed_raw(frames: Sequence[Any]) -> np.ndarray:
-                return embed(*(list(column) for column in zip(*frames, strict=True)))
+                columns = [list(column) for column in zip(*frames, strict=True)]
+                if len(columns) == 4:
+                    return embed(*columns[:3], is_map=columns[3])
+                return embed(*columns)
 
             runners = [embed_prepared or embed_raw] * workers
         self._runners = list(runners)
@@ -81,6 +88,7 @@ class InferenceQueue:
             for i, run in enumerate(self._runners)
         ]
         self._on_batch = on_batch
+        self._map_frames_differ = map_frames_differ
         self._started = False
         self._preparing = 0  # frames admitted by embed/embed_many whose preprocessing has not finished
         self._idle = 0  # workers waiting for a first item
@@ -102,10 +110,18 @@ class InferenceQueue:
             thread.join(timeout=30)
         self._started = False
 
-    def submit(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> Future:
+    def submit(
+        self, image: np.ndarray, points: np.ndarray, calib: Calibration | None, is_map: bool = False
+    ) -> Future:
         """Queue one frame (preparing it here, in the caller's thread, when a ``prepare`` is set)."""
-        frame = (image, points, calib) if self._prepare is None else self._prepare(image, points, calib)
-        return self._submit_prepared(frame)
+        return self._submit_prepared(self._frame(image, points, calib, is_map))
+
+    def _frame(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None, is_map: bool) -> Any:
+        """What a worker gets for one frame: the raw tuple, or what ``prepare`` makes of it."""
+        role = (is_map,) if self._map_frames_differ else ()
+        if self._prepare is None:
+            return (image, points, calib, *role)
+        return self._prepare(image, points, calib, *role)
 
     def _submit_prepared(self, frame: Any) -> Future:
         if not self._started:
@@ -119,31 +135,36 @@ class InferenceQueue:
         with self._counts_lock:
             self._preparing += frames
 
-    async def _embed_announced(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None):
+    async def _embed_announced(
+        self, image: np.ndarray, points: np.ndarray, calib: Calibration | None, is_map: bool = False
+    ):
         """Prepare one announced frame, queue it, then stop counting it as on its way (in that order,
         so a worker never sees neither the frame nor its announcement)."""
         try:
             if self._prepare is None:
-                frame: Any = (image, points, calib)
+                frame: Any = self._frame(image, points, calib, is_map)
             else:
                 loop = asyncio.get_running_loop()
                 frame = await loop.run_in_executor(
-                    self._prepare_executor, self._prepare, image, points, calib
+                    self._prepare_executor, self._frame, image, points, calib, is_map
                 )
             future = self._submit_prepared(frame)
         finally:
             self._announce(-1)
         return await asyncio.wrap_future(future)
 
-    async def embed(self, image: np.ndarray, points: np.ndarray, calib: Calibration | None) -> np.ndarray:
+    async def embed(
+        self, image: np.ndarray, points: np.ndarray, calib: Calibration | None, is_map: bool = False
+    ) -> np.ndarray:
+        """One frame's descriptor; ``is_map``: an enrolment frame, not a query."""
         self._announce(1)
-        return await self._embed_announced(image, points, calib)
+        return await self._embed_announced(image, points, calib, is_map)
 
     async def embed_many(
-        self, frames: Sequence[tuple[np.ndarray, np.ndarray, Calibration | None]]
+        self, frames: Sequence[tuple[np.ndarray, np.ndarray, Calibration | None]], is_map: bool = False
     ) -> list[np.ndarray]:
         self._announce(len(frames))
-        return list(await asyncio.gather(*(self._embed_announced(*frame) for frame in frames)))
+        return list(await asyncio.gather(*(self._embed_announced(*frame, is_map) for frame in frames)))
 
     # -- worker side ------------------------------------------------------------------------------
 

@@ -156,6 +156,7 @@ class ServiceState:
                 embed_prepared=embedder.embed_prepared if staged and not in_processes else None,
                 prepare_executor=self.cpu_pool,
                 runners=[p.embed for p in self.model_processes] if in_processes else None,
+                map_frames_differ=bool(getattr(embedder, "map_frames_differ", False)),
             )
             self.inference.start()
             if self._on_ready is not None:

@@ -34,7 +34,7 @@ import numpy as np
 log = logging.getLogger("prfusion.service")
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-Frame = tuple[np.ndarray, np.ndarray, Any]  # (image, points, calibration or None)
+Frame = tuple  # (image, points, calibration or None[, is_map]): service/inference.py
 
 
 class WorkerError(RuntimeError):
@@ -95,8 +95,9 @@ def _serve(
         if op == "stop":
             return
         try:
-            images, points, calibs = (list(column) for column in zip(*frames, strict=True))
-            reply: tuple[str, Any] = ("ok", embedder.embed(images, points, calibs))
+            columns = [list(column) for column in zip(*frames, strict=True)]
+            is_map = columns[3] if len(columns) == 4 else False  # (image, points, calib[, is_map])
+            reply: tuple[str, Any] = ("ok", embedder.embed(*columns[:3], is_map=is_map))
         except Exception as err:
             reply = ("error", f"{type(err).__name__}: {err}")
         try:

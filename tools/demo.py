@@ -67,7 +67,7 @@ def enroll_demo_section(state: ServiceState, seed: int = DEMO_SEED, frames: int 
         if len(batch) == 8 or i == len(run) - 1:
             calib = dataset.calib if embedder.uses_calibration else None
             descriptors = embedder.embed(
-                [f.image for f, _, _ in batch], [p for _, p, _ in batch], [calib] * len(batch)
+                [f.image for f, _, _ in batch], [p for _, p, _ in batch], [calib] * len(batch), is_map=True
             )
             for (f, _, sha_i), descriptor in zip(batch, descriptors, strict=True):
                 records.append(

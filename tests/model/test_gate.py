@@ -206,3 +206,63 @@ def test_a_stored_config_without_gate_features_reads_the_first_set():
     stored = load_config("prfusion++", GATED).to_dict()
     del stored["gate_features"]
     assert ModelConfig.from_stored(stored).gate_features == 1
+
+
+QUERIES_ONLY = {**GATED, "gate_queries_only": True}
+
+
+def _skewed(emb: Embedder) -> Embedder:
+    """The embedder with a gate that no longer outputs 1 everywhere (an untrained one does)."""
+    assert emb.model.block_gate is not None
+    with torch.no_grad():
+        emb.model.block_gate.mlp[2].bias.copy_(torch.tensor([1.5, -1.0, 0.5, -2.0]))
+    return emb
+
+
+def test_gate_queries_only_leaves_map_frames_ungated(frames, calib):
+    """A map frame takes the fixed block_weights (the gate's output 1), a query the gate's multipliers;
+    in one batch together each is described as if alone."""
+    emb = _skewed(_embedder(QUERIES_ONLY))
+    ungated = _embedder(QUERIES_ONLY)  # same weights, untrained gate: multipliers 1 for every frame
+    images, points = [f[0] for f in frames], [f[1] for f in frames]
+    assert emb.map_frames_differ and not _embedder().map_frames_differ
+    as_map = emb.embed(images, points, [calib] * 3, is_map=True)
+    as_query = emb.embed(images, points, [calib] * 3)
+    assert np.allclose(as_map, ungated.embed(images, points, [calib] * 3), atol=1e-5)
+    assert not np.allclose(as_map, as_query, atol=1e-3)
+    mixed = emb.embed(images, points, [calib] * 3, is_map=[True, False, True])
+    assert np.allclose(mixed[[0, 2]], as_map[[0, 2]], atol=1e-5)
+    assert np.allclose(mixed[1], as_query[1], atol=1e-5)
+
+
+def test_without_gate_queries_only_map_and_query_frames_are_alike(frames, calib):
+    emb = _skewed(_embedder())
+    images, points = [f[0] for f in frames], [f[1] for f in frames]
+    as_map = emb.embed(images, points, [calib] * 3, is_map=True)
+    assert np.allclose(as_map, emb.embed(images, points, [calib] * 3), atol=1e-6)
+
+
+def test_gate_queries_only_map_frame_without_a_sensor_drops_its_blocks(frames, calib):
+    emb = _skewed(_embedder(QUERIES_ONLY))
+    images = [f[0] for f in frames]
+    as_map = emb.embed(images, [None] * 3, [calib] * 3, is_map=True)
+    assert np.all(as_map[:, block_columns(emb.config)["3d"]] == 0)
+
+
+def test_image_block_is_an_efficientnet_of_its_own_and_needs_a_camera(frames, calib):
+    overrides = {
+        **GATED,
+        "image_backbone_kind": "efficientnet-lite0",
+        "image_block": True,
+        "block_weights": {"f_gfm": 0.5, "2d": 1.0, "3d": 1.0, "cam": 1.0, "image": 1.0},
+    }
+    emb = _embedder(overrides)
+    assert emb.config.descriptor_blocks == ("f_gfm", "2d", "3d", "cam", "image")
+    assert emb.model.image_expert is not emb.model.image_backbone
+    points = [f[1] for f in frames]
+    lidar_only = emb.embed([None] * 3, points, [calib] * 3)
+    assert np.all(lidar_only[:, block_columns(emb.config)["image"]] == 0)
+    with pytest.raises(ValueError, match="image_backbone_kind must match"):
+        load_config("prfusion++", {**overrides, "image_backbone_kind": "cnn"})
+    with pytest.raises(ValueError, match="gate_queries_only needs block_gate"):
+        load_config("prfusion++", {**TINY, "gate_queries_only": True})

@@ -195,6 +195,55 @@ def test_lone_frame_is_not_held_for_company():
     assert elapsed < 30  # held for the wait it would be a full minute
 
 
+@pytest.mark.parametrize("staged", [False, True])
+def test_a_map_frame_reaches_the_model_flagged_when_map_frames_differ(staged):
+    """Enrolment passes is_map=True; a model whose map descriptors differ (gate_queries_only) gets the flag
+    per frame, both raw (embed) and staged (prepare), in one micro-batch with queries."""
+    seen: list[bool] = []
+
+    def embed(images, points, calibs, is_map=None):
+        seen.extend(is_map if is_map is not None else [None] * len(points))
+        return np.stack([np.full(2, 1.0 if m else 0.0, np.float32) for m in seen[-len(points) :]])
+
+    def prepare(image, points, calib, is_map=None):
+        return is_map
+
+    def embed_prepared(flags):
+        seen.extend(flags)
+        return np.stack([np.full(2, 1.0 if m else 0.0, np.float32) for m in flags])
+
+    staging = {"prepare": prepare, "embed_prepared": embed_prepared} if staged else {}
+    queue = InferenceQueue(
+        None if staged else embed, max_batch=8, max_wait_ms=200, map_frames_differ=True, **staging
+    )
+    queue.start()
+
+    async def run():
+        return await asyncio.gather(
+            queue.embed_many([_frame(1.0), _frame(2.0)], is_map=True), queue.embed(*_frame(3.0))
+        )
+
+    try:
+        (map_a, map_b), query = asyncio.run(run())
+    finally:
+        queue.stop()
+    assert map_a[0] == map_b[0] == 1.0 and query[0] == 0.0
+    assert sorted(seen) == [False, True, True]
+
+
+def test_the_map_flag_is_dropped_for_a_model_whose_map_frames_do_not_differ():
+    def embed(images, points, calibs):  # the signature a plain embedder or a test fake has
+        return np.zeros((len(points), 2), np.float32)
+
+    queue = InferenceQueue(embed, max_batch=4, max_wait_ms=10)
+    queue.start()
+    try:
+        out = asyncio.run(queue.embed_many([_frame(1.0)], is_map=True))
+    finally:
+        queue.stop()
+    assert out[0].shape == (2,)
+
+
 def test_one_bad_frame_does_not_fail_its_batch():
     def embed(images, points, calibs):
         if any(p[0, 0] < 0 for p in points):
