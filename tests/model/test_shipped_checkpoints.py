@@ -21,6 +21,7 @@ EXPECTED_DIM = {
     "prfusion++": 384,
     "prfusion++-robust": 512,
     "prfusion++-robust-lidar": 640,
+    "prfusion++-robust-experts": 768,
 }
 
 
@@ -59,3 +60,29 @@ def test_stored_config_reads_back_as_stored(variant):
     assert typed == {**LEGACY_DEFAULTS, **stored}
     if stored_training is not None:  # training keys added since keep their defaults
         assert {key: typed_training[key] for key in stored_training} == stored_training
+
+
+def test_the_experts_blocks_are_the_shipped_single_sensor_models():
+    """prfusion++-robust-experts' "image" and "lidar" blocks are image-gem-lite0's and points' descriptors
+    (composed by warm start, never fused), and its map frames take the fixed block weights."""
+    from model.network import block_columns
+
+    experts = Embedder.load(CHECKPOINT_DIR / "prfusion++-robust-experts.pt")
+    assert experts.map_frames_differ
+    rng = np.random.default_rng(1)
+    image = rng.integers(0, 255, size=(240, 320, 3), dtype=np.uint8)
+    points = np.concatenate(
+        [rng.uniform(-30, 30, size=(4000, 3)), rng.uniform(0, 1, size=(4000, 1))], axis=1
+    ).astype(np.float32)
+    columns = block_columns(experts.config)
+    described = experts.embed([image], [points], [SYNTHTOWN_CALIBRATION], is_map=True)[0]
+    for block, single in (("image", "image-gem-lite0"), ("lidar", "points")):
+        alone = Embedder.load(CHECKPOINT_DIR / f"{single}.pt").embed(
+            [image], [points], [SYNTHTOWN_CALIBRATION]
+        )[0]
+        part = described[columns[block]]
+        assert np.allclose(part / np.linalg.norm(part), alone, atol=1e-5), block
+    weights = experts.config.block_weights
+    norms = {name: float(np.linalg.norm(described[cols])) for name, cols in columns.items()}
+    ratio = norms["image"] / norms["lidar"]
+    assert ratio == pytest.approx(weights["image"] / weights["lidar"], rel=1e-4)  # ungated map frame
