@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -13,7 +15,7 @@ from model.config import load_config
 from model.data import TownFrames
 from model.embedder import Embedder
 from model.gate import FEATURE_SETS, QUALITY_FEATURES, BlockGate
-from model.gate_fit import GateSet, _embed_batch, fit, gated_descriptors, listwise_loss, main
+from model.gate_fit import GateSet, _embed_batch, fit, fit_towns, gated_descriptors, listwise_loss, main
 from model.network import block_columns
 from model.preprocess import prepare_frame
 from sensordata.registry import open_dataset
@@ -60,6 +62,45 @@ def test_gated_descriptors_are_what_the_network_serves(frames, calib):
         served = model(batch)
         refit = gated_descriptors(model.block_gate, _weights(config), s)
     assert torch.allclose(served, refit, atol=1e-5)
+
+
+def test_queries_only_descriptors_are_what_the_network_serves_for_map_and_query_frames(frames, calib):
+    """With gate_queries_only the fit sees map frames at the fixed weights and queries gated, as served."""
+    torch.manual_seed(0)
+    config = load_config("prfusion++", {**GATED, "gate_queries_only": True})
+    model = build_model(config).eval()
+    torch.nn.init.normal_(model.block_gate.mlp[2].weight, std=0.5)
+    pre = model.preprocess_config
+    prepared = [prepare_frame(img, pts, calib, pre) for img, pts in frames]
+    is_map = torch.tensor([True, False, True])
+    prepared = [dataclasses.replace(f, is_map=bool(m)) for f, m in zip(prepared, is_map, strict=True)]
+    batch = collate(prepared)
+    blocks, feats, has_image, has_points = _embed_batch(model, batch)
+    s = GateSet(
+        "t",
+        blocks,
+        feats,
+        has_image,
+        has_points,
+        torch.zeros(3, 2),
+        is_map,
+        torch.zeros(3, 2, dtype=torch.bool),
+    )
+    with torch.no_grad():
+        served = model(batch)
+        refit = gated_descriptors(model.block_gate, _weights(config), s, queries_only=True)
+        symmetric = gated_descriptors(model.block_gate, _weights(config), s)
+    assert torch.allclose(served, refit, atol=1e-5)
+    assert not torch.allclose(served[is_map], symmetric[is_map], atol=1e-3)
+    assert torch.allclose(served[~is_map], symmetric[~is_map], atol=1e-5)
+
+
+def test_fit_towns_replaces_the_training_towns_only_when_asked():
+    settings = load_config("prfusion++", GATED).training
+    assert fit_towns(settings, None, None) is settings
+    other = fit_towns(settings, "2101,2102", 2105)
+    assert other.train_seeds == (2101, 2102) and other.val_seed == 2105
+    assert other.frames == settings.frames and other.epochs == settings.epochs
 
 
 def _two_block_set(n_places: int, copies: int, seed: int) -> GateSet:
