@@ -41,7 +41,7 @@ from model.gate import FEATURE_SETS, QUALITY_FEATURES, BlockGate, quality_featur
 from model.network import block_columns
 from model.preprocess import prepare_frame
 from model.recall import recall_at_n
-from model.train import fault_gate_loss, load_towns, make_batch, warm_start
+from model.train import FAULT_TARGETS, fault_gate_loss, load_towns, make_batch, warm_start
 
 log = logging.getLogger("prfusion.model")
 CHUNK = 8  # frames per forward pass
@@ -179,6 +179,7 @@ def fit(
     fault_weight: float = 0.0,
     blocks: tuple[str, ...] = (),
     queries_only: bool = False,
+    fault_targets: tuple[float, float, float] = FAULT_TARGETS,
 ) -> tuple[BlockGate, list[dict]]:
     """Full-batch Adam on the listwise loss over every training town, plus ``fault_weight`` times the
     training's fault-target loss (``model.train.fault_gate_loss``) as a prior; returns the gate of the step
@@ -195,7 +196,7 @@ def fit(
                 desc = gated_descriptors(gate, weights, s, g, queries_only)
                 term = listwise_loss(desc, s, positive_m, temperature)
                 if fault_weight:
-                    term = term + fault_weight * fault_gate_loss(g, blocks, s.faults)
+                    term = term + fault_weight * fault_gate_loss(g, blocks, s.faults, fault_targets)
                 terms.append(term)
             loss = torch.stack(terms).mean()
             loss.backward()
@@ -211,6 +212,13 @@ def fit(
                 best, best_state = val_r1, copy.deepcopy(gate.state_dict())
     gate.load_state_dict(best_state)
     return gate, history
+
+
+def _three_floats(text: str) -> tuple[float, float, float]:
+    values = tuple(float(v) for v in text.split(","))
+    if len(values) != 3 or not all(0.0 <= v <= 2.0 for v in values):
+        raise argparse.ArgumentTypeError(f"need three multipliers in [0, 2], got {text!r}")
+    return values  # type: ignore[return-value]
 
 
 def fit_towns(settings: TrainingConfig, towns: str | None, val_town: int | None) -> TrainingConfig:
@@ -281,6 +289,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--fault-weight", type=float, default=0.0, help="weight of the fault-target prior (default 0: none)"
+    )
+    parser.add_argument(
+        "--fault-targets",
+        type=_three_floats,
+        default=FAULT_TARGETS,
+        help="the fault prior's multipliers (0..2) for a faulty sensor's own blocks, blocks fusing it and "
+        f"the other sensor's blocks, comma-separated (default {','.join(f'{t:g}' for t in FAULT_TARGETS)})",
     )
     parser.add_argument(
         "--stale-camera",
@@ -363,6 +378,7 @@ def main(argv: list[str] | None = None) -> int:
         args.fault_weight,
         config.descriptor_blocks,
         config.gate_queries_only,
+        args.fault_targets,
     )
     model.block_gate = fitted
     meta["gate_fit"] = {
@@ -374,6 +390,7 @@ def main(argv: list[str] | None = None) -> int:
         "lr": args.lr,
         "temperature": args.temperature,
         "fault_weight": args.fault_weight,
+        "fault_targets": list(args.fault_targets),
         "stale_camera": args.stale_camera,
         "fresh": args.fresh,
         "gate_features": config.gate_features,

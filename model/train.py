@@ -184,23 +184,31 @@ GATE_TARGET_TEMPERATURE = 0.05  # margin difference (unit-block distance) that m
 FAULT_TARGETS = (0.2, 0.5, 1.8)
 
 
-def fault_targets(blocks: tuple[str, ...], faults: torch.Tensor) -> torch.Tensor:
-    """B×blocks gate targets from the sensor-fault labels (LiDAR, camera) of ``make_batch``."""
+def fault_targets(
+    blocks: tuple[str, ...], faults: torch.Tensor, targets: tuple[float, float, float] = FAULT_TARGETS
+) -> torch.Tensor:
+    """B×blocks gate targets from the sensor-fault labels (LiDAR, camera) of ``make_batch``; ``targets``:
+    (the faulty sensor's own blocks, blocks fusing it, the other sensor's blocks)."""
     faulty_only = {"lidar": faults[:, 0] & ~faults[:, 1], "camera": faults[:, 1] & ~faults[:, 0]}
     target = torch.ones(faults.shape[0], len(blocks))
     for b, name in enumerate(blocks):
         uses = block_sensors(name)
         for sensor, frames in faulty_only.items():
-            own, fused, other = FAULT_TARGETS
+            own, fused, other = targets
             target[frames, b] = own if uses == (sensor,) else fused if sensor in uses else other
     return target
 
 
-def fault_gate_loss(gate: torch.Tensor, blocks: tuple[str, ...], faults: torch.Tensor) -> torch.Tensor:
+def fault_gate_loss(
+    gate: torch.Tensor,
+    blocks: tuple[str, ...],
+    faults: torch.Tensor,
+    targets: tuple[float, float, float] = FAULT_TARGETS,
+) -> torch.Tensor:
     """Binary cross-entropy of B×blocks gate multipliers (0..2) against ``fault_targets``; a block dropped
     for an absent sensor (multiplier 0) has no target."""
     present = gate.detach() > 0
-    target = fault_targets(blocks, faults)
+    target = fault_targets(blocks, faults, targets)
     return torch.nn.functional.binary_cross_entropy(gate[present] / 2, target[present] / 2)
 
 

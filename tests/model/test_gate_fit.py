@@ -285,3 +285,17 @@ def test_stale_images_come_from_another_place_and_are_labelled(tiny_town):
     assert view.points is tiny_town.points and tiny_town.images[0] is not None
     untouched, none = with_stale_images(tiny_town, idx, 0.0, np.random.default_rng(0))
     assert untouched is tiny_town and not none.any()
+
+
+def test_fault_targets_are_three_multipliers_and_reach_the_prior():
+    from model.gate_fit import _three_floats
+    from model.train import fault_targets
+
+    assert _three_floats("0.05,0.5,1.8") == (0.05, 0.5, 1.8)
+    for bad in ("0.1,0.5", "0.1,0.5,2.5"):
+        with pytest.raises(Exception, match="three multipliers"):
+            _three_floats(bad)
+    blocks = ("3d", "cam", "2d")
+    lidar_fault = torch.tensor([[True, False]])
+    target = fault_targets(blocks, lidar_fault, (0.05, 0.5, 1.8))
+    assert torch.allclose(target, torch.tensor([[0.05, 1.8, 0.5]]))
