@@ -82,7 +82,7 @@ class Embedder:
         self.sensor_sets: tuple[tuple[str, ...], ...] = config.sensor_sets
         # True: a map (enrolment) frame gets another descriptor than the same frame as a query (config
         # gate_queries_only), so callers must say which a frame is (``is_map``).
-        self.map_frames_differ: bool = bool(config.block_gate and config.gate_queries_only)
+        self.map_frames_differ: bool = config.gate_queries_only  # needs block_gate (ModelConfig)
 
     @classmethod
     def load(

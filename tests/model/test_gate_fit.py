@@ -36,18 +36,20 @@ def _weights(config) -> torch.Tensor:
     return torch.tensor([config.block_weights.get(n, 0.0) for n in config.descriptor_blocks])
 
 
-def test_gated_descriptors_are_what_the_network_serves(frames, calib):
-    """The fit optimises exactly the descriptor PlaceNet outputs, for any gate, with a sensor missing too."""
+def _skewed_model(overrides: dict):
+    """A tiny gated network whose gate is not 1 everywhere (an untrained one is)."""
     torch.manual_seed(0)
-    config = load_config("prfusion++", GATED)
-    model = build_model(config).eval()
-    torch.nn.init.normal_(model.block_gate.mlp[2].weight, std=0.5)  # a gate that is not 1 everywhere
-    pre = model.preprocess_config
-    prepared = [prepare_frame(img, pts, calib, pre) for img, pts in frames]
-    prepared.append(prepare_frame(frames[0][0], None, calib, pre))
+    model = build_model(load_config("prfusion++", overrides)).eval()
+    torch.nn.init.normal_(model.block_gate.mlp[2].weight, std=0.5)
+    return model
+
+
+def _served_set(model, prepared) -> tuple:
+    """The batch of ``prepared`` frames and the GateSet the fit would build from it (their is_map flags)."""
     batch = collate(prepared)
     blocks, feats, has_image, has_points = _embed_batch(model, batch)
     n = len(prepared)
+    is_map = torch.tensor([f.is_map for f in prepared])
     s = GateSet(
         "t",
         blocks,
@@ -55,41 +57,41 @@ def test_gated_descriptors_are_what_the_network_serves(frames, calib):
         has_image,
         has_points,
         torch.zeros(n, 2),
-        torch.zeros(n, dtype=torch.bool),
+        is_map,
         torch.zeros(n, 2, dtype=torch.bool),
     )
+    return batch, s
+
+
+def test_gated_descriptors_are_what_the_network_serves(frames, calib):
+    """The fit optimises exactly the descriptor PlaceNet outputs, for any gate, with a sensor missing too."""
+    model = _skewed_model(GATED)
+    pre = model.preprocess_config
+    prepared = [prepare_frame(img, pts, calib, pre) for img, pts in frames]
+    prepared.append(prepare_frame(frames[0][0], None, calib, pre))
+    batch, s = _served_set(model, prepared)
     with torch.no_grad():
         served = model(batch)
-        refit = gated_descriptors(model.block_gate, _weights(config), s)
+        refit = gated_descriptors(model.block_gate, _weights(model.config), s)
     assert torch.allclose(served, refit, atol=1e-5)
 
 
 def test_queries_only_descriptors_are_what_the_network_serves_for_map_and_query_frames(frames, calib):
     """With gate_queries_only the fit sees map frames at the fixed weights and queries gated, as served."""
-    torch.manual_seed(0)
-    config = load_config("prfusion++", {**GATED, "gate_queries_only": True})
-    model = build_model(config).eval()
-    torch.nn.init.normal_(model.block_gate.mlp[2].weight, std=0.5)
+    model = _skewed_model({**GATED, "gate_queries_only": True})
     pre = model.preprocess_config
-    prepared = [prepare_frame(img, pts, calib, pre) for img, pts in frames]
-    is_map = torch.tensor([True, False, True])
-    prepared = [dataclasses.replace(f, is_map=bool(m)) for f, m in zip(prepared, is_map, strict=True)]
-    batch = collate(prepared)
-    blocks, feats, has_image, has_points = _embed_batch(model, batch)
-    s = GateSet(
-        "t",
-        blocks,
-        feats,
-        has_image,
-        has_points,
-        torch.zeros(3, 2),
-        is_map,
-        torch.zeros(3, 2, dtype=torch.bool),
-    )
+    flags = (True, False, True)
+    prepared = [
+        dataclasses.replace(prepare_frame(img, pts, calib, pre), is_map=m)
+        for (img, pts), m in zip(frames, flags, strict=True)
+    ]
+    batch, s = _served_set(model, prepared)
+    is_map = s.is_map
+    weights = _weights(model.config)
     with torch.no_grad():
         served = model(batch)
-        refit = gated_descriptors(model.block_gate, _weights(config), s, queries_only=True)
-        symmetric = gated_descriptors(model.block_gate, _weights(config), s)
+        refit = gated_descriptors(model.block_gate, weights, s, queries_only=True)
+        symmetric = gated_descriptors(model.block_gate, weights, s)
     assert torch.allclose(served, refit, atol=1e-5)
     assert not torch.allclose(served[is_map], symmetric[is_map], atol=1e-3)
     assert torch.allclose(served[~is_map], symmetric[~is_map], atol=1e-5)
