@@ -90,12 +90,19 @@ def with_stale_images(town: TownFrames, idx: np.ndarray, share: float, rng: np.r
 
 
 def embed_town(
-    model, town: TownFrames, copies: int, rng: np.random.Generator, stale_camera: float = 0.0
+    model,
+    town: TownFrames,
+    copies: int,
+    rng: np.random.Generator,
+    stale_camera: float = 0.0,
+    jitter: bool = True,
 ) -> GateSet:
     """The map frames clean, every query-run frame ``copies`` times through ``make_batch``'s augmentation;
     with ``stale_camera``, that share of the queries also shows another place's image (``with_stale_images``):
     without it the fit learns to trust any camera its statistics call sound, and an unseen camera fault then
-    misleads it."""
+    misleads it. ``jitter`` False: the queries carry the recipe's sensor faults only, not its regularising
+    jitter (``make_batch``), so the gate learns what each block is worth on frames as a sensor delivers them;
+    the photometric jitter otherwise hides how differently the camera blocks hold up at night."""
     settings = model.config.training
     pre = model.preprocess_config
     calibrated = model.config.uses_calibration
@@ -114,7 +121,7 @@ def embed_town(
             batch, fault = collate(frames), torch.zeros(len(idx), 2, dtype=torch.bool)
         else:
             view, stale = with_stale_images(town, idx, stale_camera, rng) if stale_camera else (town, None)
-            batch, _, fault = make_batch(view, idx, pre, calibrated, settings, rng)
+            batch, _, fault = make_batch(view, idx, pre, calibrated, settings, rng, jitter)
             if stale is not None:
                 fault[:, 1] |= torch.from_numpy(stale)
         parts.append(_embed_batch(model, batch))
@@ -304,6 +311,11 @@ def main(argv: list[str] | None = None) -> int:
         help="share of queries shown another place's image (default 0)",
     )
     parser.add_argument(
+        "--no-jitter",
+        action="store_true",
+        help="queries with the recipe's sensor faults only, without its photometric and point jitter",
+    )
+    parser.add_argument(
         "--gate-features",
         type=int,
         choices=sorted(FEATURE_SETS),
@@ -333,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
         args.cache
         / (
             f"{source_sha[:16]}-{AUGMENT_VERSION}-q{QUALITY_FEATURES}-c{args.copies}-s{args.seed}"
-            f"-st{args.stale_camera:g}{towns_key}.pt"
+            f"-st{args.stale_camera:g}{'-j0' if args.no_jitter else ''}{towns_key}.pt"
         )
         if args.cache
         else None
@@ -343,7 +355,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         rng = np.random.default_rng([args.seed, 20])
         towns, val_town = load_towns(settings)
-        sets = [embed_town(model, town, args.copies, rng, args.stale_camera) for town in [*towns, val_town]]
+        sets = [
+            embed_town(model, town, args.copies, rng, args.stale_camera, not args.no_jitter)
+            for town in [*towns, val_town]
+        ]
         if cached is not None:
             cached.parent.mkdir(parents=True, exist_ok=True)
             torch.save([vars(s) for s in sets], cached)
@@ -392,6 +407,7 @@ def main(argv: list[str] | None = None) -> int:
         "fault_weight": args.fault_weight,
         "fault_targets": list(args.fault_targets),
         "stale_camera": args.stale_camera,
+        "jitter": not args.no_jitter,
         "fresh": args.fresh,
         "gate_features": config.gate_features,
         "towns": list(settings.train_seeds),

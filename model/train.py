@@ -104,11 +104,19 @@ def training_settings(config: ModelConfig, args: argparse.Namespace) -> Training
 
 
 def make_batch(
-    town: TownFrames, idx: np.ndarray, pre: PreprocessConfig, calibrated: bool, s: TrainingConfig, rng
+    town: TownFrames,
+    idx: np.ndarray,
+    pre: PreprocessConfig,
+    calibrated: bool,
+    s: TrainingConfig,
+    rng,
+    jitter: bool = True,
 ):
     """One augmented training batch, its positions and B×2 sensor-fault labels (LiDAR, camera: degraded or
     removed). Modality dropout and degradations draw from ``rng`` only when their setting is on, so a run
-    without them samples exactly as before they existed."""
+    without them samples exactly as before they existed. ``jitter`` False keeps the sensor faults (dropout,
+    degradations, calibration dropout) but leaves out the regularising jitter (photometric, night
+    darkening, point dropout / noise / yaw): frames as a sensor with those faults would deliver them."""
     frames, faults = [], []
     for i in idx:
         calib = town.calib if calibrated and rng.random() >= s.calib_dropout else None
@@ -122,14 +130,13 @@ def make_batch(
                 points, lidar_degraded = degrade_points(points, rng), True
             else:
                 image, camera_degraded = degrade_image(image, rng), True
-        if s.night_augment > 0 and not drop_camera and rng.random() < s.night_augment:
-            image = darken_image(image, rng)
-        points, calib = augment_points(points, calib, rng)
-        frames.append(
-            prepare_frame(
-                None if drop_camera else augment_image(image, rng), None if drop_lidar else points, calib, pre
-            )
-        )
+        if jitter:
+            if s.night_augment > 0 and not drop_camera and rng.random() < s.night_augment:
+                image = darken_image(image, rng)
+            points, calib = augment_points(points, calib, rng)
+            image = image if drop_camera else augment_image(image, rng)
+        image = None if drop_camera else image
+        frames.append(prepare_frame(image, None if drop_lidar else points, calib, pre))
         faults.append((drop_lidar or lidar_degraded, drop_camera or camera_degraded))
     return collate(frames), torch.from_numpy(town.xy[idx]), torch.tensor(faults, dtype=torch.bool)
 

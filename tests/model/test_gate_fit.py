@@ -199,6 +199,12 @@ def test_the_command_refits_the_gate_and_nothing_else(tiny_town, tmp_path):
     )
     again = read_checkpoint(tmp_path / "again.pt")["state_dict"]
     assert all(torch.allclose(again[k], after["state_dict"][k], atol=1e-6) for k in changed)
+    # Queries without the recipe's jitter are other frames: their own cache entry, recorded in the meta.
+    args = ["--checkpoint", str(source), "--steps", "0", "--copies", "1", "--threads", "1", "--no-jitter"]
+    assert main([*args, "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "j.pt")]) == 0
+    assert len(list((tmp_path / "cache").iterdir())) == 2
+    assert read_checkpoint(tmp_path / "j.pt")["meta"]["gate_fit"]["jitter"] is False
+    assert record["jitter"] is True
 
 
 def test_the_command_refits_a_fresh_gate_on_the_second_feature_set(tiny_town, tmp_path):

@@ -106,6 +106,27 @@ def test_without_dropout_and_degradation_batches_sample_as_before(tiny_town):
     assert rng_a.random() == rng_b.random()
 
 
+def test_without_jitter_a_batch_carries_the_faults_and_nothing_else(tiny_town):
+    """jitter=False (what model.gate_fit --no-jitter embeds): a frame the recipe left sound is the sensor's
+    frame exactly, and dropout and degradations still happen and are labelled."""
+    from model.batch import collate
+    from model.preprocess import prepare_frame
+
+    pre = PlaceNet(load_config("prfusion++", ROBUST)).preprocess_config
+    idx = np.arange(len(tiny_town))
+    settings = _settings(modality_dropout=0.3, sensor_degradation=0.6, night_augment=0.5)
+    batch, _, faults = make_batch(tiny_town, idx, pre, True, settings, np.random.default_rng(4), jitter=False)
+    sound = ~faults.any(dim=1)
+    assert sound.any() and faults.any()
+    for row in torch.nonzero(sound).flatten().tolist():
+        i = idx[row]
+        raw = collate([prepare_frame(tiny_town.images[i], tiny_town.points[i], tiny_town.calib, pre)])
+        assert torch.equal(batch.images[row], raw.images[0])
+        assert torch.equal(batch.token_xyz[row][batch.token_mask[row]], raw.token_xyz[0][raw.token_mask[0]])
+    jittered, _, _ = make_batch(tiny_town, idx, pre, True, settings, np.random.default_rng(4))
+    assert not torch.equal(jittered.images[sound], batch.images[sound])
+
+
 def test_modality_dropout_is_refused_for_a_model_that_needs_both_sensors():
     import argparse
 
