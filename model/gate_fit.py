@@ -157,10 +157,21 @@ def gated_descriptors(
     return F.normalize((s.blocks * (weights[None, :] * g)[..., None]).flatten(1), dim=1)
 
 
-def listwise_loss(desc: torch.Tensor, s: GateSet, positive_m: float, temperature: float) -> torch.Tensor:
-    """Mean over queries with a map frame within ``positive_m`` of -log(softmax mass on those frames)."""
+def listwise_loss(
+    desc: torch.Tensor, s: GateSet, positive_m: float, temperature: float, standardise: bool = False
+) -> torch.Tensor:
+    """Mean over queries with a map frame within ``positive_m`` of -log(softmax mass on those frames).
+
+    ``standardise``: each query's similarities become z-scores over its map before the softmax (the
+    temperature is then in standard deviations). A ranking does not change with the scale of a query's
+    similarities, but the raw softmax does: under gate_queries_only a gate that spreads a query's weight
+    over the blocks the map weighs most raises that scale and lowers the loss whatever it does to the
+    ranking, which held a degraded query's weight away from its one strong block."""
     maps, queries = desc[s.is_map], desc[~s.is_map]
-    logits = queries @ maps.T / temperature
+    sim = queries @ maps.T
+    if standardise:
+        sim = (sim - sim.mean(dim=1, keepdim=True)) / (sim.std(dim=1, keepdim=True) + 1e-6)
+    logits = sim / temperature
     positive = torch.cdist(s.xy[~s.is_map], s.xy[s.is_map]) <= positive_m
     keep = positive.any(dim=1)
     positive_mass = torch.logsumexp(logits.masked_fill(~positive, float("-inf")), dim=1)
@@ -187,6 +198,7 @@ def fit(
     blocks: tuple[str, ...] = (),
     queries_only: bool = False,
     fault_targets: tuple[float, float, float] = FAULT_TARGETS,
+    standardise: bool = False,
 ) -> tuple[BlockGate, list[dict]]:
     """Full-batch Adam on the listwise loss over every training town, plus ``fault_weight`` times the
     training's fault-target loss (``model.train.fault_gate_loss``) as a prior; returns the gate of the step
@@ -201,7 +213,7 @@ def fit(
             for s in train:
                 g = gate.weigh(s.feats, s.has_image, s.has_points)
                 desc = gated_descriptors(gate, weights, s, g, queries_only)
-                term = listwise_loss(desc, s, positive_m, temperature)
+                term = listwise_loss(desc, s, positive_m, temperature, standardise)
                 if fault_weight:
                     term = term + fault_weight * fault_gate_loss(g, blocks, s.faults, fault_targets)
                 terms.append(term)
@@ -212,7 +224,7 @@ def fit(
             with torch.no_grad():
                 val_desc = gated_descriptors(gate, weights, val, queries_only=queries_only)
                 val_r1 = recall_at_1(val_desc, val)
-                val_loss = float(listwise_loss(val_desc, val, positive_m, temperature))
+                val_loss = float(listwise_loss(val_desc, val, positive_m, temperature, standardise))
             history.append({"step": step, "val_r1": round(val_r1, 2), "val_loss": round(val_loss, 4)})
             log.info("gate fit step %d: validation R@1 %.2f, loss %.4f", step, val_r1, val_loss)
             if val_r1 >= best:
@@ -290,6 +302,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lr", type=float, default=3e-3)
     parser.add_argument(
         "--temperature", type=float, default=0.05, help="of the listwise softmax (default 0.05)"
+    )
+    parser.add_argument(
+        "--standardise",
+        action="store_true",
+        help="z-score each query's similarities before the softmax (--temperature then in standard "
+        "deviations; 0.25 is a good start); see listwise_loss",
     )
     parser.add_argument(
         "--fresh", action="store_true", help="start from an untrained gate, not the stored one"
@@ -394,6 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         config.descriptor_blocks,
         config.gate_queries_only,
         args.fault_targets,
+        args.standardise,
     )
     model.block_gate = fitted
     meta["gate_fit"] = {
@@ -404,6 +423,7 @@ def main(argv: list[str] | None = None) -> int:
         "steps": args.steps,
         "lr": args.lr,
         "temperature": args.temperature,
+        "standardise": args.standardise,
         "fault_weight": args.fault_weight,
         "fault_targets": list(args.fault_targets),
         "stale_camera": args.stale_camera,

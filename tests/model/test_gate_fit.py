@@ -141,6 +141,27 @@ def test_the_fit_turns_up_the_block_that_tells_places_apart():
     assert max(h["val_r1"] for h in history) >= history[0]["val_r1"]
 
 
+def test_standardised_loss_ignores_the_scale_of_a_querys_similarities():
+    """A ranking does not change when a query's similarities are scaled; the standardised loss does not
+    either, the raw one does (what let a gate lower the raw loss by spreading a query's weight)."""
+    s = _two_block_set(20, 3, 0)
+    desc = gated_descriptors(BlockGate(("3d", "cam"), 60.0, 96), torch.ones(2), s)
+    scaled = torch.where(s.is_map[:, None], desc, 3.0 * desc)
+    raw, raw_scaled = (listwise_loss(d, s, 10.0, 0.05).item() for d in (desc, scaled))
+    z, z_scaled = (listwise_loss(d, s, 10.0, 0.25, standardise=True).item() for d in (desc, scaled))
+    assert abs(raw - raw_scaled) > 1e-3
+    assert z == pytest.approx(z_scaled, rel=1e-5)
+
+
+def test_the_standardised_fit_turns_up_the_block_that_tells_places_apart():
+    train, val = _two_block_set(20, 3, 0), _two_block_set(20, 3, 1)
+    gate = BlockGate(("3d", "cam"), 60.0, 96)
+    fitted, _ = fit(gate, torch.ones(2), [train], val, 100, 0.05, 10.0, 0.25, standardise=True)
+    with torch.no_grad():
+        g = fitted.weigh(train.feats, train.has_image, train.has_points)
+    assert g[:, 1].mean() > 1.5 * g[:, 0].mean()
+
+
 @pytest.fixture
 def tiny_town(tmp_path, monkeypatch) -> TownFrames:
     town = TownFrames.load(open_dataset(write_tiny_dataset(tmp_path / "tiny")), progress=False)
@@ -204,7 +225,7 @@ def test_the_command_refits_the_gate_and_nothing_else(tiny_town, tmp_path):
     assert main([*args, "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "j.pt")]) == 0
     assert len(list((tmp_path / "cache").iterdir())) == 2
     assert read_checkpoint(tmp_path / "j.pt")["meta"]["gate_fit"]["jitter"] is False
-    assert record["jitter"] is True
+    assert record["jitter"] is True and record["standardise"] is False
 
 
 def test_the_command_refits_a_fresh_gate_on_the_second_feature_set(tiny_town, tmp_path):
