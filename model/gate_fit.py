@@ -178,6 +178,22 @@ def listwise_loss(
     return (torch.logsumexp(logits, dim=1) - positive_mass)[keep].mean()
 
 
+def anchor_loss(gate: BlockGate, g: torch.Tensor, s: GateSet, queries_only: bool) -> torch.Tensor:
+    """Mean squared log multiplier over the gated frames' blocks they have. Why: the standardised loss does
+    not see the multipliers' common scale, nor a block whose map weight is too small to move a ranking, so
+    without an anchor the fit may leave a query's norm on such a block and the served distances shrink to
+    a sliver (every map frame ~1.3 away, top-1 and top-2 apart by 1e-4: below bf16's resolution)."""
+    keep = ~gate.dropped(s.has_image, s.has_points)
+    if queries_only:
+        keep &= ~s.is_map[:, None]
+    return torch.log(g[keep].clamp_min(1e-6)).pow(2).mean()
+
+
+def median_top1_distance(desc: torch.Tensor, s: GateSet) -> float:
+    """Median distance from a query to its nearest map frame: what the service reports for its best match."""
+    return float(torch.cdist(desc[~s.is_map], desc[s.is_map]).amin(dim=1).median())
+
+
 def recall_at_1(desc: torch.Tensor, s: GateSet, threshold_m: float = 25.0) -> float:
     """R@1 (percent) of the set's queries against its map, as the evaluation scores it."""
     d, xy = desc.numpy(), s.xy.numpy()
@@ -199,38 +215,70 @@ def fit(
     queries_only: bool = False,
     fault_targets: tuple[float, float, float] = FAULT_TARGETS,
     standardise: bool = False,
-) -> tuple[BlockGate, list[dict]]:
+    anchor_weight: float = 0.0,
+    fit_weights: bool = False,
+) -> tuple[BlockGate, torch.Tensor, list[dict]]:
     """Full-batch Adam on the listwise loss over every training town, plus ``fault_weight`` times the
-    training's fault-target loss (``model.train.fault_gate_loss``) as a prior; returns the gate of the step
-    with the best validation R@1 (ties: the later step) and the history."""
+    training's fault-target loss (``model.train.fault_gate_loss``) as a prior and ``anchor_weight`` times
+    ``anchor_loss``; returns the gate and block weights of the step with the best validation R@1 (ties:
+    the later step) and the history. ``fit_weights``: the block weights (the map's, under
+    gate_queries_only) are fitted too, at the same L2 norm, a block weighted 0 staying 0: the anchor then
+    holds the multipliers near 1 on average while the weights take the blocks' average worth."""
     gate = copy.deepcopy(gate)
-    optimizer = torch.optim.Adam(gate.parameters(), lr=lr)
-    best, best_state, history = -1.0, copy.deepcopy(gate.state_dict()), []
+    present = weights > 0
+    log_weights = torch.nn.Parameter(weights.clamp_min(1e-6).log(), requires_grad=fit_weights)
+
+    def current_weights() -> torch.Tensor:
+        w = log_weights.exp() * present
+        return w * (weights.norm() / w.norm())
+
+    params = [*gate.parameters(), log_weights] if fit_weights else list(gate.parameters())
+    optimizer = torch.optim.Adam(params, lr=lr)
+    best, history = -1.0, []
+    best_state, best_weights = copy.deepcopy(gate.state_dict()), weights.clone()
     for step in tqdm(range(steps + 1), desc="gate fit", leave=False):
         if step:
             optimizer.zero_grad()
             terms = []
+            weights_now = current_weights()
             for s in train:
                 g = gate.weigh(s.feats, s.has_image, s.has_points)
-                desc = gated_descriptors(gate, weights, s, g, queries_only)
+                desc = gated_descriptors(gate, weights_now, s, g, queries_only)
                 term = listwise_loss(desc, s, positive_m, temperature, standardise)
                 if fault_weight:
                     term = term + fault_weight * fault_gate_loss(g, blocks, s.faults, fault_targets)
+                if anchor_weight:
+                    term = term + anchor_weight * anchor_loss(gate, g, s, queries_only)
                 terms.append(term)
             loss = torch.stack(terms).mean()
             loss.backward()
             optimizer.step()
         if step % 25 == 0:
             with torch.no_grad():
-                val_desc = gated_descriptors(gate, weights, val, queries_only=queries_only)
+                weights_now = current_weights()
+                val_desc = gated_descriptors(gate, weights_now, val, queries_only=queries_only)
                 val_r1 = recall_at_1(val_desc, val)
                 val_loss = float(listwise_loss(val_desc, val, positive_m, temperature, standardise))
-            history.append({"step": step, "val_r1": round(val_r1, 2), "val_loss": round(val_loss, 4)})
-            log.info("gate fit step %d: validation R@1 %.2f, loss %.4f", step, val_r1, val_loss)
+                top1 = median_top1_distance(val_desc, val)
+            history.append(
+                {
+                    "step": step,
+                    "val_r1": round(val_r1, 2),
+                    "val_loss": round(val_loss, 4),
+                    "val_top1": round(top1, 4),
+                }
+            )
+            log.info(
+                "gate fit step %d: validation R@1 %.2f, loss %.4f, median top-1 distance %.3f",
+                step,
+                val_r1,
+                val_loss,
+                top1,
+            )
             if val_r1 >= best:
-                best, best_state = val_r1, copy.deepcopy(gate.state_dict())
+                best, best_state, best_weights = val_r1, copy.deepcopy(gate.state_dict()), weights_now.clone()
     gate.load_state_dict(best_state)
-    return gate, history
+    return gate, best_weights, history
 
 
 def _three_floats(text: str) -> tuple[float, float, float]:
@@ -308,6 +356,18 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="z-score each query's similarities before the softmax (--temperature then in standard "
         "deviations; 0.25 is a good start); see listwise_loss",
+    )
+    parser.add_argument(
+        "--anchor-weight",
+        type=float,
+        default=0.0,
+        help="weight of the mean squared log multiplier, keeping multipliers near 1 where the ranking does "
+        "not need them moved (default 0); use it with --standardise, see anchor_loss",
+    )
+    parser.add_argument(
+        "--fit-block-weights",
+        action="store_true",
+        help="fit the config's block_weights (the map's weights under gate_queries_only) with the gate",
     )
     parser.add_argument(
         "--fresh", action="store_true", help="start from an untrained gate, not the stored one"
@@ -399,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
         before = recall_at_1(
             gated_descriptors(model.block_gate, weights, val, queries_only=config.gate_queries_only), val
         )
-    fitted, history = fit(
+    fitted, fitted_weights, history = fit(
         gate,
         weights,
         train,
@@ -413,8 +473,17 @@ def main(argv: list[str] | None = None) -> int:
         config.gate_queries_only,
         args.fault_targets,
         args.standardise,
+        args.anchor_weight,
+        args.fit_block_weights,
     )
     model.block_gate = fitted
+    if args.fit_block_weights:
+        fitted_map = {
+            name: round(float(w), 4) for name, w in zip(config.descriptor_blocks, fitted_weights, strict=True)
+        }
+        meta["block_weights_before"] = dict(config.block_weights or {})
+        config = dataclasses.replace(config, block_weights=fitted_map)
+        model.config = config
     meta["gate_fit"] = {
         "from": [path for path, _ in sources],
         "from_sha256": [sha for _, sha in sources],
@@ -424,6 +493,8 @@ def main(argv: list[str] | None = None) -> int:
         "lr": args.lr,
         "temperature": args.temperature,
         "standardise": args.standardise,
+        "anchor_weight": args.anchor_weight,
+        "fit_block_weights": args.fit_block_weights,
         "fault_weight": args.fault_weight,
         "fault_targets": list(args.fault_targets),
         "stale_camera": args.stale_camera,

@@ -15,7 +15,17 @@ from model.config import load_config
 from model.data import TownFrames
 from model.embedder import Embedder
 from model.gate import FEATURE_SETS, QUALITY_FEATURES, BlockGate
-from model.gate_fit import GateSet, _embed_batch, fit, fit_towns, gated_descriptors, listwise_loss, main
+from model.gate_fit import (
+    GateSet,
+    _embed_batch,
+    anchor_loss,
+    fit,
+    fit_towns,
+    gated_descriptors,
+    listwise_loss,
+    main,
+    median_top1_distance,
+)
 from model.network import block_columns
 from model.preprocess import prepare_frame
 from sensordata.registry import open_dataset
@@ -131,7 +141,7 @@ def test_the_fit_turns_up_the_block_that_tells_places_apart():
     gate = BlockGate(("3d", "cam"), 60.0, 96)
     weights = torch.ones(2)
     before = listwise_loss(gated_descriptors(gate, weights, train), train, 10.0, 0.05).item()
-    fitted, history = fit(gate, weights, [train], val, 100, 0.05, 10.0, 0.05)
+    fitted, _, history = fit(gate, weights, [train], val, 100, 0.05, 10.0, 0.05)
     after = listwise_loss(gated_descriptors(fitted, weights, train), train, 10.0, 0.05).item()
     assert after < before
     with torch.no_grad():
@@ -156,10 +166,65 @@ def test_standardised_loss_ignores_the_scale_of_a_querys_similarities():
 def test_the_standardised_fit_turns_up_the_block_that_tells_places_apart():
     train, val = _two_block_set(20, 3, 0), _two_block_set(20, 3, 1)
     gate = BlockGate(("3d", "cam"), 60.0, 96)
-    fitted, _ = fit(gate, torch.ones(2), [train], val, 100, 0.05, 10.0, 0.25, standardise=True)
+    fitted, _, _ = fit(gate, torch.ones(2), [train], val, 100, 0.05, 10.0, 0.25, standardise=True)
     with torch.no_grad():
         g = fitted.weigh(train.feats, train.has_image, train.has_points)
     assert g[:, 1].mean() > 1.5 * g[:, 0].mean()
+
+
+def test_the_anchor_is_zero_at_one_and_counts_only_what_the_gate_weighs():
+    s = _two_block_set(10, 2, 0)
+    gate = BlockGate(("3d", "cam"), 60.0, 96)
+    ones = gate.weigh(s.feats, s.has_image, s.has_points)
+    assert anchor_loss(gate, ones, s, queries_only=True).item() == 0.0
+    skewed = ones.clone()
+    skewed[s.is_map] = 0.1  # map frames: not gated under gate_queries_only, so not counted
+    assert anchor_loss(gate, skewed, s, queries_only=True).item() == 0.0
+    assert anchor_loss(gate, skewed, s, queries_only=False).item() > 0.0
+    s.has_points[:] = False  # the "3d" block is dropped (multiplier 0): not a multiplier to anchor
+    dropped = gate.weigh(s.feats, s.has_image, s.has_points)
+    assert anchor_loss(gate, dropped, s, queries_only=True).item() == 0.0
+
+
+def test_the_median_top1_distance_is_what_the_best_match_is_served_at():
+    s = _two_block_set(10, 2, 0)
+    desc = torch.nn.functional.normalize(
+        torch.randn(len(s.xy), 8, generator=torch.Generator().manual_seed(0)), dim=1
+    )
+    desc[~s.is_map] = desc[s.is_map].repeat(2, 1)  # every query is its place's map frame exactly
+    assert median_top1_distance(desc, s) == pytest.approx(0.0, abs=1e-3)
+    desc[~s.is_map] = -desc[~s.is_map]
+    assert median_top1_distance(desc, s) > 0.5
+
+
+def test_the_anchor_keeps_the_standardised_fit_nearer_one():
+    """Standardised, the loss cannot see the multipliers' common scale; the anchor holds it."""
+    train, val = _two_block_set(20, 3, 0), _two_block_set(20, 3, 1)
+    gate = BlockGate(("3d", "cam"), 60.0, 96)
+    args = (torch.ones(2), [train], val, 150, 0.05, 10.0, 0.25)
+    free, _, _ = fit(gate, *args, queries_only=True, standardise=True)
+    held, _, history = fit(gate, *args, queries_only=True, standardise=True, anchor_weight=1.0)
+    with torch.no_grad():
+        spread = [
+            anchor_loss(gate, g.weigh(train.feats, train.has_image, train.has_points), train, True)
+            for g in (free, held)
+        ]
+        g = held.weigh(train.feats, train.has_image, train.has_points)
+    assert spread[1] < spread[0]
+    assert g[:, 1].mean() > g[:, 0].mean()  # it still turns up the block that tells places apart
+    assert history[-1]["val_top1"] > 0
+
+
+def test_fitted_block_weights_favour_the_block_that_tells_places_apart():
+    train, val = _two_block_set(20, 3, 0), _two_block_set(20, 3, 1)
+    gate = BlockGate(("3d", "cam"), 60.0, 96)
+    weights = torch.ones(2)
+    _, fixed, _ = fit(gate, weights, [train], val, 100, 0.05, 10.0, 0.25, standardise=True)
+    _, fitted, _ = fit(gate, weights, [train], val, 100, 0.05, 10.0, 0.25, standardise=True, fit_weights=True)
+    assert torch.equal(fixed, weights)
+    assert fitted[1] > fitted[0] and fitted.norm().item() == pytest.approx(weights.norm().item(), rel=1e-5)
+    _, kept, _ = fit(gate, torch.tensor([0.0, 1.0]), [train], val, 25, 0.05, 10.0, 0.25, fit_weights=True)
+    assert kept[0] == 0.0  # a block weighted 0 stays out
 
 
 @pytest.fixture
@@ -221,10 +286,15 @@ def test_the_command_refits_the_gate_and_nothing_else(tiny_town, tmp_path):
     again = read_checkpoint(tmp_path / "again.pt")["state_dict"]
     assert all(torch.allclose(again[k], after["state_dict"][k], atol=1e-6) for k in changed)
     # Queries without the recipe's jitter are other frames: their own cache entry, recorded in the meta.
-    args = ["--checkpoint", str(source), "--steps", "0", "--copies", "1", "--threads", "1", "--no-jitter"]
+    args = ["--checkpoint", str(source), "--steps", "25", "--copies", "1", "--threads", "1", "--no-jitter"]
+    args += ["--standardise", "--temperature", "0.25", "--anchor-weight", "0.01", "--fit-block-weights"]
     assert main([*args, "--cache", str(tmp_path / "cache"), "--out", str(tmp_path / "j.pt")]) == 0
     assert len(list((tmp_path / "cache").iterdir())) == 2
-    assert read_checkpoint(tmp_path / "j.pt")["meta"]["gate_fit"]["jitter"] is False
+    refit = read_checkpoint(tmp_path / "j.pt")
+    assert refit["meta"]["gate_fit"]["jitter"] is False and refit["meta"]["gate_fit"]["standardise"] is True
+    # The fitted block weights are the served model's: its config carries them, the meta the ones before.
+    assert refit["meta"]["block_weights_before"] == GATED["block_weights"]
+    assert Embedder.load(tmp_path / "j.pt").model.config.block_weights == refit["config"].block_weights
     assert record["jitter"] is True and record["standardise"] is False
 
 
