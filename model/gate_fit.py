@@ -182,7 +182,7 @@ def anchor_loss(gate: BlockGate, g: torch.Tensor, s: GateSet, queries_only: bool
     """Mean squared log multiplier over the gated frames' blocks they have. Why: the standardised loss does
     not see the multipliers' common scale, nor a block whose map weight is too small to move a ranking, so
     without an anchor the fit may leave a query's norm on such a block and the served distances shrink to
-    a sliver (every map frame ~1.3 away, top-1 and top-2 apart by 1e-4: below bf16's resolution)."""
+    a sliver (every map frame ~1.3 away, top-1 and top-2 apart by ~6e-4: below bf16's resolution)."""
     keep = ~gate.dropped(s.has_image, s.has_points)
     if queries_only:
         keep &= ~s.is_map[:, None]
@@ -201,54 +201,65 @@ def recall_at_1(desc: torch.Tensor, s: GateSet, threshold_m: float = 25.0) -> fl
     return float(recall_at_n(d[m], xy[m], d[~m], xy[~m], threshold_m, 1)[0][0])
 
 
+@dataclass(frozen=True)
+class FitSettings:
+    """What `fit` optimises and how (the command's options; docs/MODEL.md § "Block gate")."""
+
+    steps: int = 400
+    lr: float = 3e-3
+    positive_m: float = 10.0
+    temperature: float = 0.05
+    fault_weight: float = 0.0
+    fault_targets: tuple[float, float, float] = FAULT_TARGETS
+    queries_only: bool = False  # config gate_queries_only: the map frames stay ungated
+    standardise: bool = False  # see listwise_loss
+    anchor_weight: float = 0.0  # see anchor_loss
+    fit_weights: bool = False  # fit the block weights too
+
+
 def fit(
     gate: BlockGate,
     weights: torch.Tensor,
     train: list[GateSet],
     val: GateSet,
-    steps: int,
-    lr: float,
-    positive_m: float,
-    temperature: float,
-    fault_weight: float = 0.0,
+    settings: FitSettings,
     blocks: tuple[str, ...] = (),
-    queries_only: bool = False,
-    fault_targets: tuple[float, float, float] = FAULT_TARGETS,
-    standardise: bool = False,
-    anchor_weight: float = 0.0,
-    fit_weights: bool = False,
 ) -> tuple[BlockGate, torch.Tensor, list[dict]]:
     """Full-batch Adam on the listwise loss over every training town, plus ``fault_weight`` times the
-    training's fault-target loss (``model.train.fault_gate_loss``) as a prior and ``anchor_weight`` times
-    ``anchor_loss``; returns the gate and block weights of the step with the best validation R@1 (ties:
-    the later step) and the history. ``fit_weights``: the block weights (the map's, under
-    gate_queries_only) are fitted too, at the same L2 norm, a block weighted 0 staying 0: the anchor then
-    holds the multipliers near 1 on average while the weights take the blocks' average worth."""
+    training's fault-target loss (``model.train.fault_gate_loss``, over the named ``blocks``) as a prior and
+    ``anchor_weight`` times ``anchor_loss``; returns the gate and block weights of the step with the best
+    validation R@1 (ties: the later step) and the history. ``fit_weights``: the block weights (the map's,
+    under gate_queries_only) are fitted too, at the same L2 norm, a block weighted 0 staying 0: the anchor
+    then holds the multipliers near 1 on average while the weights take the blocks' average worth."""
     gate = copy.deepcopy(gate)
     present = weights > 0
-    log_weights = torch.nn.Parameter(weights.clamp_min(1e-6).log(), requires_grad=fit_weights)
+    log_weights = torch.nn.Parameter(weights.clamp_min(1e-6).log())
 
     def current_weights() -> torch.Tensor:
+        if not settings.fit_weights:
+            return weights
         w = log_weights.exp() * present
         return w * (weights.norm() / w.norm())
 
-    params = [*gate.parameters(), log_weights] if fit_weights else list(gate.parameters())
-    optimizer = torch.optim.Adam(params, lr=lr)
+    params = [*gate.parameters(), log_weights] if settings.fit_weights else list(gate.parameters())
+    optimizer = torch.optim.Adam(params, lr=settings.lr)
     best, history = -1.0, []
     best_state, best_weights = copy.deepcopy(gate.state_dict()), weights.clone()
-    for step in tqdm(range(steps + 1), desc="gate fit", leave=False):
+    for step in tqdm(range(settings.steps + 1), desc="gate fit", leave=False):
         if step:
             optimizer.zero_grad()
             terms = []
             weights_now = current_weights()
             for s in train:
                 g = gate.weigh(s.feats, s.has_image, s.has_points)
-                desc = gated_descriptors(gate, weights_now, s, g, queries_only)
-                term = listwise_loss(desc, s, positive_m, temperature, standardise)
-                if fault_weight:
-                    term = term + fault_weight * fault_gate_loss(g, blocks, s.faults, fault_targets)
-                if anchor_weight:
-                    term = term + anchor_weight * anchor_loss(gate, g, s, queries_only)
+                desc = gated_descriptors(gate, weights_now, s, g, settings.queries_only)
+                term = listwise_loss(desc, s, settings.positive_m, settings.temperature, settings.standardise)
+                if settings.fault_weight:
+                    term = term + settings.fault_weight * fault_gate_loss(
+                        g, blocks, s.faults, settings.fault_targets
+                    )
+                if settings.anchor_weight:
+                    term = term + settings.anchor_weight * anchor_loss(gate, g, s, settings.queries_only)
                 terms.append(term)
             loss = torch.stack(terms).mean()
             loss.backward()
@@ -256,9 +267,13 @@ def fit(
         if step % 25 == 0:
             with torch.no_grad():
                 weights_now = current_weights()
-                val_desc = gated_descriptors(gate, weights_now, val, queries_only=queries_only)
+                val_desc = gated_descriptors(gate, weights_now, val, queries_only=settings.queries_only)
                 val_r1 = recall_at_1(val_desc, val)
-                val_loss = float(listwise_loss(val_desc, val, positive_m, temperature, standardise))
+                val_loss = float(
+                    listwise_loss(
+                        val_desc, val, settings.positive_m, settings.temperature, settings.standardise
+                    )
+                )
                 top1 = median_top1_distance(val_desc, val)
             history.append(
                 {
@@ -464,17 +479,19 @@ def main(argv: list[str] | None = None) -> int:
         weights,
         train,
         val,
-        args.steps,
-        args.lr,
-        settings.positive_m,
-        args.temperature,
-        args.fault_weight,
+        FitSettings(
+            steps=args.steps,
+            lr=args.lr,
+            positive_m=settings.positive_m,
+            temperature=args.temperature,
+            fault_weight=args.fault_weight,
+            fault_targets=args.fault_targets,
+            queries_only=config.gate_queries_only,
+            standardise=args.standardise,
+            anchor_weight=args.anchor_weight,
+            fit_weights=args.fit_block_weights,
+        ),
         config.descriptor_blocks,
-        config.gate_queries_only,
-        args.fault_targets,
-        args.standardise,
-        args.anchor_weight,
-        args.fit_block_weights,
     )
     model.block_gate = fitted
     if args.fit_block_weights:

@@ -16,6 +16,7 @@ from model.data import TownFrames
 from model.embedder import Embedder
 from model.gate import FEATURE_SETS, QUALITY_FEATURES, BlockGate
 from model.gate_fit import (
+    FitSettings,
     GateSet,
     _embed_batch,
     anchor_loss,
@@ -141,7 +142,7 @@ def test_the_fit_turns_up_the_block_that_tells_places_apart():
     gate = BlockGate(("3d", "cam"), 60.0, 96)
     weights = torch.ones(2)
     before = listwise_loss(gated_descriptors(gate, weights, train), train, 10.0, 0.05).item()
-    fitted, _, history = fit(gate, weights, [train], val, 100, 0.05, 10.0, 0.05)
+    fitted, _, history = fit(gate, weights, [train], val, FitSettings(100, 0.05, 10.0, 0.05))
     after = listwise_loss(gated_descriptors(fitted, weights, train), train, 10.0, 0.05).item()
     assert after < before
     with torch.no_grad():
@@ -166,7 +167,9 @@ def test_standardised_loss_ignores_the_scale_of_a_querys_similarities():
 def test_the_standardised_fit_turns_up_the_block_that_tells_places_apart():
     train, val = _two_block_set(20, 3, 0), _two_block_set(20, 3, 1)
     gate = BlockGate(("3d", "cam"), 60.0, 96)
-    fitted, _, _ = fit(gate, torch.ones(2), [train], val, 100, 0.05, 10.0, 0.25, standardise=True)
+    fitted, _, _ = fit(
+        gate, torch.ones(2), [train], val, FitSettings(100, 0.05, 10.0, 0.25, standardise=True)
+    )
     with torch.no_grad():
         g = fitted.weigh(train.feats, train.has_image, train.has_points)
     assert g[:, 1].mean() > 1.5 * g[:, 0].mean()
@@ -201,9 +204,10 @@ def test_the_anchor_keeps_the_standardised_fit_nearer_one():
     """Standardised, the loss cannot see the multipliers' common scale; the anchor holds it."""
     train, val = _two_block_set(20, 3, 0), _two_block_set(20, 3, 1)
     gate = BlockGate(("3d", "cam"), 60.0, 96)
-    args = (torch.ones(2), [train], val, 150, 0.05, 10.0, 0.25)
-    free, _, _ = fit(gate, *args, queries_only=True, standardise=True)
-    held, _, history = fit(gate, *args, queries_only=True, standardise=True, anchor_weight=1.0)
+    free_fit = FitSettings(150, 0.05, 10.0, 0.25, queries_only=True, standardise=True)
+    free, _, _ = fit(gate, torch.ones(2), [train], val, free_fit)
+    held_fit = dataclasses.replace(free_fit, anchor_weight=1.0)
+    held, _, history = fit(gate, torch.ones(2), [train], val, held_fit)
     with torch.no_grad():
         spread = [
             anchor_loss(gate, g.weigh(train.feats, train.has_image, train.has_points), train, True)
@@ -219,11 +223,13 @@ def test_fitted_block_weights_favour_the_block_that_tells_places_apart():
     train, val = _two_block_set(20, 3, 0), _two_block_set(20, 3, 1)
     gate = BlockGate(("3d", "cam"), 60.0, 96)
     weights = torch.ones(2)
-    _, fixed, _ = fit(gate, weights, [train], val, 100, 0.05, 10.0, 0.25, standardise=True)
-    _, fitted, _ = fit(gate, weights, [train], val, 100, 0.05, 10.0, 0.25, standardise=True, fit_weights=True)
+    standardised = FitSettings(100, 0.05, 10.0, 0.25, standardise=True)
+    _, fixed, _ = fit(gate, weights, [train], val, standardised)
+    _, fitted, _ = fit(gate, weights, [train], val, dataclasses.replace(standardised, fit_weights=True))
     assert torch.equal(fixed, weights)
     assert fitted[1] > fitted[0] and fitted.norm().item() == pytest.approx(weights.norm().item(), rel=1e-5)
-    _, kept, _ = fit(gate, torch.tensor([0.0, 1.0]), [train], val, 25, 0.05, 10.0, 0.25, fit_weights=True)
+    only_cam = torch.tensor([0.0, 1.0])
+    _, kept, _ = fit(gate, only_cam, [train], val, FitSettings(25, 0.05, 10.0, 0.25, fit_weights=True))
     assert kept[0] == 0.0  # a block weighted 0 stays out
 
 
