@@ -121,7 +121,12 @@ class PointBackbone(nn.Module):
         # True while exporting (model/export.py): sums as segments of the sorted indices (scatter_mean).
         self.segment_sums = False
 
-    def forward(self, batch: Batch) -> torch.Tensor:
+    def neighbours(self, batch: Batch) -> torch.Tensor:
+        """B×N×knn indices of each token's nearest tokens: the k-NN graph the message layers share."""
+        return knn_indices(batch.token_xyz, batch.token_mask, self.knn)
+
+    def forward(self, batch: Batch, knn: torch.Tensor | None = None) -> torch.Tensor:
+        """``knn``: this batch's ``neighbours``, when another backbone with the same k computed them."""
         b, n = batch.token_mask.shape
         point = self.point_mlp(batch.point_feats)
         voxel = scatter_mean(point, batch.point_voxel, batch.voxel_feats.shape[0], self.segment_sums)
@@ -129,7 +134,7 @@ class PointBackbone(nn.Module):
         token = scatter_mean(voxel, batch.voxel_token, b * n, self.segment_sums).view(b, n, -1)
         h = self.token_mlp(torch.cat([token, batch.token_feats], dim=-1))
         if self.layers:
-            knn = knn_indices(batch.token_xyz, batch.token_mask, self.knn)
+            knn = self.neighbours(batch) if knn is None else knn
             for layer in self.layers:
                 h = layer(h, batch.token_xyz, knn)
         return self.norm(h) * batch.token_mask.unsqueeze(-1)

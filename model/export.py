@@ -5,7 +5,8 @@ Writes ``DIR/model.onnx`` (opset 18, dynamic batch / point / voxel / token sizes
 extractor, ``onboard/``, needs to turn a frame into those inputs: image size and normalisation, voxel
 sizes, caps, the rig if the model fuses locally, the descriptor layout and the checkpoint's sha256).
 
-The graph is exported with ``PointBackbone.segment_sums`` on: scatter means as segment sums over the
+The graph is exported with ``LocalFusion.compact_windows`` off (every window padded alike) and
+``PointBackbone.segment_sums`` on: scatter means as segment sums over the
 voxel-sorted points instead of ``index_add_``, whose ScatterND(reduction=add) onnxruntime's CPU kernel
 computes wrongly on 2 threads when indices repeat (``check_graph`` refuses such a graph).
 """
@@ -20,8 +21,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from model.backbones import PointBackbone
 from model.batch import Batch, collate
 from model.embedder import Embedder
+from model.fusion import LocalFusion
 from model.network import block_columns
 from model.preprocess import PreparedFrame, prepare_frame
 from sensordata.geometry import Calibration
@@ -160,6 +163,15 @@ def preprocess_spec(embedder: Embedder, calib: Calibration | None) -> dict:
     }
 
 
+def _set_export_mode(net: torch.nn.Module, exporting: bool) -> None:
+    """Every point backbone sums by segments and the LFM pads every window alike while exporting."""
+    for module in net.modules():
+        if isinstance(module, PointBackbone):
+            module.segment_sums = exporting
+        elif isinstance(module, LocalFusion):
+            module.compact_windows = not exporting  # data-dependent window counts do not export
+
+
 def export_onnx(
     checkpoint: str | Path, out_dir: str | Path, calib: Calibration | None = None, verify: bool = True
 ) -> dict:
@@ -180,9 +192,7 @@ def export_onnx(
     batch = collate(frames)
     inputs = tuple(getattr(batch, name) for name in INPUT_NAMES)
     wrapper = BatchInputs(net).eval()
-    point_backbone = getattr(net, "point_backbone", None)
-    if point_backbone is not None:
-        point_backbone.segment_sums = True
+    _set_export_mode(net, True)
     try:
         with torch.inference_mode(False), torch.no_grad():
             program = torch.onnx.export(
@@ -199,8 +209,7 @@ def export_onnx(
         model_path = out / "model.onnx"
         program.save(str(model_path), external_data=False)
     finally:
-        if point_backbone is not None:
-            point_backbone.segment_sums = False
+        _set_export_mode(net, False)
     check_graph(model_path)
     spec = preprocess_spec(embedder, calib)
     (out / "preprocess.json").write_text(json.dumps(spec, indent=2) + "\n")

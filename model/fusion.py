@@ -126,16 +126,45 @@ class LocalFusion(nn.Module):
         self.attention = build_attention(channels, attention)
         self.mlp_2d = MLP(channels)
         self.mlp_3d = MLP(channels)
+        # False while exporting (model/export.py): every window padded alike, no data-dependent shapes.
+        self.compact_windows = True
 
     def window_of_tokens(self, token_cell: torch.Tensor, mask3d: torch.Tensor) -> torch.Tensor:
         """B×N window id of each 3D token, -1 for tokens outside the image and padding."""
         win = self.cell_window[token_cell.clamp(min=0)]
         return torch.where((token_cell >= 0) & mask3d, win, torch.full_like(win, -1))
 
+    def _attend_windows_with_points(
+        self, pixels_in, pixel_valid, x3, points_mask, keys, order, starts, rank, per_window: int
+    ):
+        """Attention where only the windows that hold a 3D token attend over points; elsewhere the
+        pixels attend among themselves (the padded path's extra keys there are all masked, so the values
+        are the same). Returns the pixels' output, the points' output rows (None: no window holds a
+        point) and each token's row among them."""
+        att = self.attention
+        n_keys, p, c = pixels_in.shape[0], self.pixels_per_window, att.out.in_features
+        out_pixels = att.attend(pixels_in, pixel_valid)
+        has_points = points_mask[:, 0]  # the window's first point slot is filled
+        windows = torch.nonzero(has_points).squeeze(1)  # (frame, window) keys holding points
+        if not windows.numel():
+            return out_pixels, None, None
+        row_of_key = torch.cumsum(has_points, 0) - 1
+        slot_of_token = row_of_key[keys.clamp(max=n_keys - 1)] * per_window + (rank - starts[keys])
+        in_window = torch.arange(per_window, device=x3.device)
+        source = (starts[windows, None] + in_window[None, :]).clamp(max=x3.shape[0] - 1)
+        mask = points_mask[windows]
+        points_in = torch.where(mask[..., None], x3[order[source]], x3.new_zeros(()))
+        out = att.attend(
+            torch.cat([pixels_in[windows], points_in], dim=1), torch.cat([pixel_valid[windows], mask], dim=1)
+        )
+        return out_pixels.index_copy(0, windows, out[:, :p]), out[:, p:].reshape(-1, c), slot_of_token
+
     def forward(self, f2d, f3d, token_cell, mask3d, has_calib):
-        """Tokens are grouped by window with gathers only (no nonzero, bincount, stable sort or branch on
-        the data, no scatter of float rows), so the graph exports to ONNX; the values are those of the
-        earlier scatter formulation bit for bit (the same rows reach the same slots)."""
+        """Tokens are grouped by window with gathers only (no bincount, stable sort or scatter of float
+        rows); the values are those of the earlier scatter formulation bit for bit (the same rows reach
+        the same slots). ``compact_windows`` (eager) attends over points only in the windows that hold
+        some; off, every window is padded alike and nothing depends on the data, so the graph exports to
+        ONNX. Both give the same values."""
         b, n, c = f3d.shape
         p = self.pixels_per_window
         window = self.window_of_tokens(token_cell, mask3d)
@@ -152,7 +181,6 @@ class LocalFusion(nn.Module):
         per_window = int(counts[:n_keys].max().clamp(min=1))
         starts = torch.cumsum(counts, 0) - counts
         rank = torch.empty_like(order).scatter_(0, order, position)  # position of each token in `order`
-        slot_of_token = keys * per_window + (rank - starts[keys])  # row in the padded windows, if seen
 
         att = self.attention
         x2 = att.project(self.norm_2d(f2d))  # B×hw×3c, each token projected once
@@ -160,23 +188,27 @@ class LocalFusion(nn.Module):
         width = x3.shape[-1]
         in_window = torch.arange(per_window, device=f3d.device)
         points_mask = in_window[None, :] < counts[:n_keys, None]  # (B·windows)×per_window
-        source = (starts[:n_keys, None] + in_window[None, :]).clamp(max=b * n - 1)
-        points_in = torch.where(points_mask[..., None], x3[order[source]], x3.new_zeros(()))
-        pixels_in = x2[:, self.pixel_index.reshape(-1)].view(b, self.n_windows, p, width)
-        tokens = torch.cat([pixels_in, points_in.view(b, self.n_windows, per_window, width)], dim=2)
-        mask = torch.cat(
-            [
-                self.pixel_valid[None].expand(b, -1, -1),
-                points_mask.view(b, self.n_windows, per_window),
-            ],
-            dim=2,
-        )
-        out = att.attend(tokens, mask)
+        pixels_in = x2[:, self.pixel_index.reshape(-1)].view(n_keys, p, width)
+        pixel_valid = self.pixel_valid[None].expand(b, -1, -1).reshape(n_keys, p)
+        if self.compact_windows:
+            out_pixels, out_points, slot_of_token = self._attend_windows_with_points(
+                pixels_in, pixel_valid, x3, points_mask, keys, order, starts, rank, per_window
+            )
+        else:  # every window padded to per_window point slots: gathers only, so the graph exports to ONNX
+            slot_of_token = keys * per_window + (rank - starts[keys])  # row in the padded windows, if seen
+            source = (starts[:n_keys, None] + in_window[None, :]).clamp(max=b * n - 1)
+            points_in = torch.where(points_mask[..., None], x3[order[source]], x3.new_zeros(()))
+            out = att.attend(
+                torch.cat([pixels_in, points_in], dim=1), torch.cat([pixel_valid, points_mask], dim=1)
+            )
+            out_pixels, out_points = out[:, :p], out[:, p:].reshape(-1, c)
 
-        mixed_2d = out[:, :, :p].reshape(b, -1, c)[:, self.cell_slot]
-        out_points = out[:, :, p:].reshape(-1, c)
-        gathered = out_points[torch.where(seen, slot_of_token, 0)]
-        mixed_3d = torch.where(seen[:, None], gathered, gathered.new_zeros(()))
+        mixed_2d = out_pixels.reshape(b, -1, c)[:, self.cell_slot]
+        if out_points is not None:
+            gathered = out_points[torch.where(seen, slot_of_token, 0)]
+            mixed_3d = torch.where(seen[:, None], gathered, gathered.new_zeros(()))
+        else:  # no 3D token falls in any window
+            mixed_3d = out_pixels.new_zeros(b * n, c)
         delta_2d = att.out(mixed_2d)
         delta_3d = att.out(mixed_3d).view(b, n, c) * seen.view(b, n, 1)
         new_2d = self.mlp_2d(f2d + delta_2d)

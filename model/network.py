@@ -136,7 +136,11 @@ class PlaceNet(nn.Module):
         parts: list[torch.Tensor] = []
         mask = batch.token_mask
         f2d = self.image_backbone(batch.images)[0] if self.config.uses_images else None
-        f3d = self.point_backbone(batch) if self.config.uses_points else None
+        knn = None
+        if self.config.uses_points and self.lidar_backbone is not None and self.point_backbone.layers:
+            # Both point backbones read the same token graph (the same k): build it once.
+            knn = self.point_backbone.neighbours(batch)
+        f3d = self.point_backbone(batch, knn) if self.config.uses_points else None
         has_calib = batch.has_calib
         if self.missing_2d is not None and self.missing_3d is not None:
             has_image, has_points = presence(batch)
@@ -164,7 +168,7 @@ class PlaceNet(nn.Module):
         if self.gem_cam is not None and self.fc_cam is not None:
             parts.append(self.fc_cam(self.gem_cam(f_cam)))
         if self.lidar_backbone is not None and self.gem_lidar is not None:
-            lidar = self.gem_lidar(self.lidar_backbone(batch), mask)
+            lidar = self.gem_lidar(self.lidar_backbone(batch, knn), mask)
             parts.append(torch.where(presence(batch)[1][:, None], lidar, torch.zeros_like(lidar)))
         if self.image_expert is not None and self.gem_image is not None:
             image = self.gem_image(self.image_expert(batch.images)[0])

@@ -1,3 +1,4 @@
+import pytest
 import torch
 
 from model.config import AttentionConfig
@@ -124,3 +125,42 @@ def test_lfm_is_skipped_without_calibration():
     lfm, f2d, f3d, cells, mask = _lfm_inputs()
     out2, out3 = lfm(f2d, f3d, cells, mask, torch.tensor([False]))
     assert torch.equal(out2, f2d) and torch.equal(out3, f3d)
+
+
+@pytest.mark.parametrize("window", [(1, 1), (2, 2)])
+def test_lfm_compact_windows_match_the_padded_ones(window):
+    """The eager path (only windows holding points attend over them) and the exported one (every window
+    padded alike) give the same values, with crowded, empty and uncalibrated frames in one batch."""
+    torch.manual_seed(0)
+    rows, cols, n = 3, 4, 9
+    lfm = LocalFusion(16, ATT, (rows, cols), window).eval()
+    for module in (lfm.attention.out, lfm.mlp_2d.fc2, lfm.mlp_3d.fc2):
+        torch.nn.init.normal_(module.weight, std=0.3)
+    f2d, f3d = torch.randn(3, rows * cols, 16), torch.randn(3, n, 16)
+    cells = torch.tensor(
+        [
+            [0, 0, 0, 5, 11, -1, 3, 3, 7],  # a crowded cell, singles, one token outside the image
+            [-1] * n,  # no token in the image
+            [1, 2, 4, 4, 4, 4, 6, 8, 10],
+        ]
+    )
+    mask = torch.ones(3, n, dtype=torch.bool)
+    mask[2, -2:] = False  # padding
+    calib = torch.tensor([True, True, False])
+    with torch.no_grad():
+        compact = lfm(f2d, f3d, cells, mask, calib)
+        lfm.compact_windows = False
+        padded = lfm(f2d, f3d, cells, mask, calib)
+    for a, b in zip(compact, padded, strict=True):
+        assert torch.allclose(a, b, atol=1e-6)
+    assert not torch.allclose(compact[0][0, 0], f2d[0, 0])  # the crowded window did fuse
+    assert torch.equal(compact[0][2], f2d[2])  # the uncalibrated frame passes through
+
+
+def test_lfm_compact_windows_without_any_point_in_view():
+    lfm, f2d, f3d, cells, mask = _lfm_inputs()
+    with torch.no_grad():
+        compact = lfm(f2d, f3d, torch.full_like(cells, -1), mask, torch.tensor([True]))
+        lfm.compact_windows = False
+        padded = lfm(f2d, f3d, torch.full_like(cells, -1), mask, torch.tensor([True]))
+    assert all(torch.allclose(a, b, atol=1e-6) for a, b in zip(compact, padded, strict=True))
