@@ -94,12 +94,16 @@ class MessagePassing(nn.Module):
         self.pos = nn.Linear(3, channels, bias=False)
         self.out = nn.Linear(channels, channels)
 
-    def forward(self, h: torch.Tensor, xyz: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
-        m = self.msg(self.norm(h))
-        neighbours = gather_rows(m, knn)
-        rel = gather_rows(xyz, knn) - xyz.unsqueeze(2)
-        message = torch.relu(neighbours + self.pos(rel / 10.0)).amax(dim=2)
-        return h + self.out(message)
+    def forward(self, h: torch.Tensor, offsets: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
+        """``offsets``: B×N×k×3 (p_j - p_i) / 10 m of each token's neighbours (``neighbour_offsets``)."""
+        messages = gather_rows(self.msg(self.norm(h)), knn).add_(self.pos(offsets))
+        # max_j relu(x_j) = relu(max_j x_j) exactly: one relu per token instead of one per neighbour.
+        return h + self.out(torch.relu(messages.amax(dim=2)))
+
+
+def neighbour_offsets(xyz: torch.Tensor, knn: torch.Tensor) -> torch.Tensor:
+    """B×N×k×3 offsets (p_j - p_i) / 10 m from each token to its neighbours, for every message layer."""
+    return (gather_rows(xyz, knn) - xyz.unsqueeze(2)) / 10.0
 
 
 class PointBackbone(nn.Module):
@@ -135,6 +139,7 @@ class PointBackbone(nn.Module):
         h = self.token_mlp(torch.cat([token, batch.token_feats], dim=-1))
         if self.layers:
             knn = self.neighbours(batch) if knn is None else knn
+            offsets = neighbour_offsets(batch.token_xyz, knn)
             for layer in self.layers:
-                h = layer(h, batch.token_xyz, knn)
+                h = layer(h, offsets, knn)
         return self.norm(h) * batch.token_mask.unsqueeze(-1)
