@@ -328,6 +328,11 @@ class ModelConfig(_Section):
     # spoil (the fused blocks carry the LiDAR, and "cam" shares their fine-tuned backbone). Warm-started
     # from image-gem-lite0.pt (docs/MODEL.md).
     image_block: bool = False
+    # True (with image_block and lidar_block): no second backbones. The "image" and "lidar" blocks pool the
+    # fused network's own backbone features before fusion, and both backbones are frozen at the
+    # single-sensor models' weights (training.init_from: image-gem-lite0.pt, points.pt), so those two blocks
+    # are those models' descriptors and only fusion is trained: one image and one point backbone per frame.
+    expert_backbones: bool = False
     # True (needs block_gate): only queries are gated; a map frame (``Batch.is_map``: enrolment) takes the
     # fixed block_weights. Why: the final normalisation turns per-frame map multipliers into per-place
     # score scales that drown the small blocks a degraded query should rank by (docs/MODEL.md).
@@ -343,6 +348,8 @@ class ModelConfig(_Section):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.expert_backbones and not (self.image_block and self.lidar_block):
+            raise ValueError("expert_backbones pools the backbones into the image and lidar blocks: set both")
         if self.block_weights is not None:
             names = self.descriptor_blocks
             weights = self.block_weights
@@ -439,6 +446,7 @@ LEGACY_DEFAULTS: dict[str, Any] = {
     "camera_block": False,
     "lidar_block": False,
     "image_block": False,
+    "expert_backbones": False,
     "gate_queries_only": False,
     "block_gate": False,
     "gate_features": 1,

@@ -72,14 +72,21 @@ class PlaceNet(nn.Module):
             nn.init.zeros_(self.fc_cam.bias)
         self.lidar_backbone = self.gem_lidar = None
         if config.lidar_block:
-            # The LiDAR's own block: a second point backbone that fusion never touches (the points model's).
-            self.lidar_backbone = _point_backbone(config)
+            # The LiDAR's own block: a second point backbone that fusion never touches (the points model's),
+            # or with expert_backbones the frozen point backbone's features before fusion.
+            self.lidar_backbone = None if config.expert_backbones else _point_backbone(config)
             self.gem_lidar = GeM()
         self.image_expert = self.gem_image = None
         if config.image_block:
-            # The camera's own block: a second image backbone that fusion never touches (image-gem-lite0's).
-            self.image_expert = PretrainedImageBackbone(c, config.image_cut_stride, grid)
+            # The camera's own block: a second image backbone that fusion never touches (image-gem-lite0's),
+            # or with expert_backbones the frozen image backbone's features before fusion.
+            self.image_expert = (
+                None if config.expert_backbones else PretrainedImageBackbone(c, config.image_cut_stride, grid)
+            )
             self.gem_image = GeM()
+        if config.expert_backbones:  # the single-sensor models' backbones and pooling, kept as they are
+            for module in (self.image_backbone, self.point_backbone, self.gem_image, self.gem_lidar):
+                module.requires_grad_(False)
         if config.block_gate:
             pre = self.preprocess_config
             self.block_gate = BlockGate(
@@ -114,6 +121,13 @@ class PlaceNet(nn.Module):
             if config.fusion_zero_init:
                 self._zero_fusion_branches()
 
+    def train(self, mode: bool = True) -> PlaceNet:
+        super().train(mode)
+        if self.config.expert_backbones:  # frozen: inference behaviour in training too
+            self.image_backbone.eval()
+            self.point_backbone.eval()
+        return self
+
     def fusion_modules(self) -> list[nn.Module]:
         """The GFMs, LFM and NDM this config builds (none for the baselines)."""
         return [m for m in (self.gfm_in, self.lfm, self.ndm, self.gfm_out) if m is not None]
@@ -141,6 +155,7 @@ class PlaceNet(nn.Module):
             # Both point backbones read the same token graph (the same k): build it once.
             knn = self.point_backbone.neighbours(batch)
         f3d = self.point_backbone(batch, knn) if self.config.uses_points else None
+        f_image, f_lidar = f2d, f3d  # the backbones' features, before a stand-in or fusion replaces them
         has_calib = batch.has_calib
         if self.missing_2d is not None and self.missing_3d is not None:
             has_image, has_points = presence(batch)
@@ -167,11 +182,15 @@ class PlaceNet(nn.Module):
             parts.append(self.fc_3d(self.gem_3d(f3d, mask)))
         if self.gem_cam is not None and self.fc_cam is not None:
             parts.append(self.fc_cam(self.gem_cam(f_cam)))
-        if self.lidar_backbone is not None and self.gem_lidar is not None:
-            lidar = self.gem_lidar(self.lidar_backbone(batch, knn), mask)
+        if self.gem_lidar is not None:
+            if self.lidar_backbone is not None:
+                f_lidar = self.lidar_backbone(batch, knn)
+            lidar = self.gem_lidar(f_lidar, mask)
             parts.append(torch.where(presence(batch)[1][:, None], lidar, torch.zeros_like(lidar)))
-        if self.image_expert is not None and self.gem_image is not None:
-            image = self.gem_image(self.image_expert(batch.images)[0])
+        if self.gem_image is not None:
+            if self.image_expert is not None:
+                f_image = self.image_expert(batch.images)[0]
+            image = self.gem_image(f_image)
             parts.append(torch.where(presence(batch)[0][:, None], image, torch.zeros_like(image)))
         if self.head == "late" and (batch.has_image is not None or batch.has_points is not None):
             # A missing sensor's block is zero, so the (normalised) descriptor is the present block alone,

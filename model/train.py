@@ -325,7 +325,8 @@ def set_train_mode(model: PlaceNet, settings: TrainingConfig) -> None:
     otherwise keeps them in eval mode)."""
     model.train()
     image_backbone = getattr(model, "image_backbone", None)
-    if settings.image_bn_adapt and isinstance(image_backbone, PretrainedImageBackbone):
+    frozen = model.config.expert_backbones
+    if settings.image_bn_adapt and not frozen and isinstance(image_backbone, PretrainedImageBackbone):
         for module in image_backbone.body.modules():
             if isinstance(module, torch.nn.BatchNorm2d):
                 module.train()
