@@ -150,14 +150,20 @@ class LocalFusion(nn.Module):
             return out_pixels, None, None
         row_of_key = torch.cumsum(has_points, 0) - 1
         slot_of_token = row_of_key[keys.clamp(max=n_keys - 1)] * per_window + (rank - starts[keys])
-        in_window = torch.arange(per_window, device=x3.device)
-        source = (starts[windows, None] + in_window[None, :]).clamp(max=x3.shape[0] - 1)
-        mask = points_mask[windows]
-        points_in = torch.where(mask[..., None], x3[order[source]], x3.new_zeros(()))
-        out = att.attend(
-            torch.cat([pixels_in[windows], points_in], dim=1), torch.cat([pixel_valid[windows], mask], dim=1)
+        out = self._window_attention(
+            pixels_in[windows], pixel_valid[windows], x3, order, starts[windows], points_mask[windows]
         )
         return out_pixels.index_copy(0, windows, out[:, :p]), out[:, p:].reshape(-1, c), slot_of_token
+
+    def _window_attention(self, pixels, pixel_valid, x3, order, starts, points_mask) -> torch.Tensor:
+        """Attention inside each window over its pixels and its points, the points padded to
+        ``points_mask``'s width: rows ``order[starts + slot]`` of the projected 3D tokens ``x3``."""
+        in_window = torch.arange(points_mask.shape[1], device=x3.device)
+        source = (starts[:, None] + in_window[None, :]).clamp(max=x3.shape[0] - 1)
+        points = torch.where(points_mask[..., None], x3[order[source]], x3.new_zeros(()))
+        return self.attention.attend(
+            torch.cat([pixels, points], dim=1), torch.cat([pixel_valid, points_mask], dim=1)
+        )
 
     def forward(self, f2d, f3d, token_cell, mask3d, has_calib):
         """Tokens are grouped by window with gathers only (no bincount, stable sort or scatter of float
@@ -196,11 +202,7 @@ class LocalFusion(nn.Module):
             )
         else:  # every window padded to per_window point slots: gathers only, so the graph exports to ONNX
             slot_of_token = keys * per_window + (rank - starts[keys])  # row in the padded windows, if seen
-            source = (starts[:n_keys, None] + in_window[None, :]).clamp(max=b * n - 1)
-            points_in = torch.where(points_mask[..., None], x3[order[source]], x3.new_zeros(()))
-            out = att.attend(
-                torch.cat([pixels_in, points_in], dim=1), torch.cat([pixel_valid, points_mask], dim=1)
-            )
+            out = self._window_attention(pixels_in, pixel_valid, x3, order, starts[:n_keys], points_mask)
             out_pixels, out_points = out[:, :p], out[:, p:].reshape(-1, c)
 
         mixed_2d = out_pixels.reshape(b, -1, c)[:, self.cell_slot]
