@@ -98,10 +98,12 @@ def clean_points(points: np.ndarray, max_range_m: float) -> np.ndarray:
         keep = (rng <= max_range_m) & (rng > 1e-3)
     if points.shape[1] == 4:
         keep &= np.isfinite(points[:, 3])
+    # Row gathers go through take/compress: numpy's boolean and fancy row indexing of a 2-D array is
+    # several times slower, and a scan is tens of thousands of rows.
     out = np.zeros((int(np.count_nonzero(keep)), 4))
-    out[:, :3] = xyz[keep]
+    out[:, :3] = np.compress(keep, xyz, axis=0)
     if points.shape[1] == 4:
-        out[:, 3] = points[keep, 3]
+        out[:, 3] = np.compress(keep, points[:, 3])
     return out
 
 
@@ -123,20 +125,40 @@ def _group(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             raise ValueError("voxel coordinates out of range; is max_range_m / voxel_size_m too large?")
         packed = (packed << _BITS) | shifted
     _, first, inverse, counts = np.unique(packed, return_index=True, return_inverse=True, return_counts=True)
-    return keys[first], inverse.reshape(-1), counts
+    return keys.take(first, axis=0), inverse.reshape(-1), counts
+
+
+def _dense_rank(values: np.ndarray) -> np.ndarray:
+    """Rank of each value among the distinct values (equal values, equal rank), from one unstable sort."""
+    order = np.argsort(values)
+    ordered = values.take(order)
+    fresh = np.empty(len(values), np.int64)
+    fresh[0] = 0
+    np.not_equal(ordered[1:], ordered[:-1], out=fresh[1:], casting="unsafe")
+    rank = np.empty(len(values), np.int64)
+    rank[order] = np.cumsum(fresh)
+    return rank
 
 
 def canonical_order(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
-    """Indices sorting points by (voxel cell, x, y, z, intensity): the same set gives the same order.
+    """Indices sorting points by (voxel cell, x, y, z, intensity): the same set gives the same rows in
+    the same order (exact duplicate rows may swap indices, which changes no value).
 
     The cell is one packed int64 key whose order is the lexicographic order of (cx, cy, cz). Sorting
-    by (cell, x) is much cheaper than by all five keys; the few runs of points sharing cell and x (a
-    float32 scan has one or two per frame) are then ordered by (y, z, intensity) among themselves.
+    by (cell, x) is much cheaper than by all five keys: one int64 key (cell, then x's rank among the
+    scan's x values) and numpy's unstable sort, vectorised on AVX-512 and several times faster than
+    a stable two-key lexsort. The few runs of points sharing cell and x (a float32 scan has one or two
+    per frame) are then ordered by (y, z, intensity) among themselves.
     """
     cells = np.floor(points[:, :3] / voxel_size_m).astype(np.int64) + _OFFSET
     packed = (cells[:, 0] << (2 * _BITS)) | (cells[:, 1] << _BITS) | cells[:, 2]
-    order = np.lexsort((points[:, 0], packed))
-    cell_sorted, x_sorted = packed[order], points[order, 0]
+    x = np.ascontiguousarray(points[:, 0])
+    rank_bits = max(1, (len(points) - 1).bit_length())
+    if len(points) and 3 * _BITS + rank_bits <= 63:  # the composite key fits an int64
+        order = np.argsort((packed << rank_bits) | _dense_rank(x))
+    else:
+        order = np.lexsort((x, packed))
+    cell_sorted, x_sorted = packed.take(order), x.take(order)
     tied = (cell_sorted[1:] == cell_sorted[:-1]) & (x_sorted[1:] == x_sorted[:-1])
     if tied.any():
         starts_run = np.concatenate([[True], ~tied])
@@ -188,10 +210,10 @@ def preprocess_points(points: np.ndarray, cfg: PreprocessConfig) -> FramePoints:
     pts = clean_points(points, cfg.max_range_m)
     if len(pts) == 0:
         return _empty_points()
-    pts = pts[canonical_order(pts, cfg.voxel_size_m)]
+    pts = pts.take(canonical_order(pts, cfg.voxel_size_m), axis=0)
     if len(pts) > cfg.max_points:
         keep = (np.arange(cfg.max_points, dtype=np.int64) * len(pts)) // cfg.max_points
-        pts = pts[keep]
+        pts = pts.take(keep, axis=0)
     xyz = pts[:, :3]
 
     token_cells, point_token, _ = _group(np.floor(xyz / cfg.token_voxel_size_m).astype(np.int64))
@@ -204,7 +226,8 @@ def preprocess_points(points: np.ndarray, cfg: PreprocessConfig) -> FramePoints:
         new_id = np.full(n_tokens, -1, dtype=np.int64)
         new_id[kept] = np.arange(len(kept))
         keep_points = new_id[point_token] >= 0
-        pts, xyz = pts[keep_points], xyz[keep_points]
+        pts = np.compress(keep_points, pts, axis=0)
+        xyz = pts[:, :3]
         point_token = new_id[point_token[keep_points]]
         n_tokens = len(kept)
     token_counts = np.bincount(point_token, minlength=n_tokens)
@@ -219,16 +242,17 @@ def preprocess_points(points: np.ndarray, cfg: PreprocessConfig) -> FramePoints:
     # Points grouped by voxel (stable: canonical order kept inside a voxel), so each voxel's points are
     # one contiguous run: the exported graph sums them as segments (model/backbones.py scatter_mean).
     by_voxel = _stable_argsort_ids(point_voxel, len(voxel_rows))
-    pts, xyz, point_voxel = pts[by_voxel], xyz[by_voxel], point_voxel[by_voxel]
+    pts, point_voxel = pts.take(by_voxel, axis=0), point_voxel.take(by_voxel)
+    xyz = pts[:, :3]
 
     # Features computed in float64 and rounded once, column block by column block, into float32.
     point_feats = np.empty((len(pts), 6), np.float32)
-    point_feats[:, 0:3] = (xyz - voxel_xyz[point_voxel]) / cfg.voxel_size_m
+    point_feats[:, 0:3] = (xyz - voxel_xyz.take(point_voxel, axis=0)) / cfg.voxel_size_m
     point_feats[:, 3] = pts[:, 3]
     point_feats[:, 4] = xyz[:, 2] / 3.0
     point_feats[:, 5] = _row_norm(xyz) / cfg.max_range_m
     voxel_feats = np.empty((len(voxel_rows), 4), np.float32)
-    voxel_feats[:, 0:3] = (voxel_xyz - token_xyz[voxel_token]) / cfg.token_voxel_size_m
+    voxel_feats[:, 0:3] = (voxel_xyz - token_xyz.take(voxel_token, axis=0)) / cfg.token_voxel_size_m
     voxel_feats[:, 3] = np.log1p(voxel_counts) / 3.0
     token_feats = np.empty((n_tokens, 4), np.float32)
     token_feats[:, 0:3] = token_xyz / cfg.max_range_m

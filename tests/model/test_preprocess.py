@@ -63,6 +63,18 @@ def test_canonical_order_is_the_five_key_order_with_and_without_ties():
     assert np.array_equal(shuffled[canonical_order(shuffled, 1.0)], tied[canonical_order(tied, 1.0)])
 
 
+def test_canonical_order_with_duplicate_rows_and_past_the_composite_key():
+    """Exact duplicate rows may trade indices but give the same rows; a scan too long for the one-int64
+    (cell, x-rank) key takes the two-key path and the same order."""
+    rng = np.random.default_rng(4)
+    pts = np.concatenate([rng.uniform(-30, 30, (2000, 3)), rng.uniform(0, 1, (2000, 1))], axis=1)
+    doubled = np.concatenate([pts, pts[:700]])[rng.permutation(2700)]
+    assert np.array_equal(doubled[canonical_order(doubled, 1.0)], doubled[_five_key_order(doubled, 1.0)])
+    long = np.concatenate([rng.uniform(-30, 30, (2**18 + 5, 3)), rng.uniform(0, 1, (2**18 + 5, 1))], axis=1)
+    assert np.array_equal(canonical_order(long, 1.0), _five_key_order(long, 1.0))
+    assert canonical_order(long[:0], 1.0).shape == (0,)
+
+
 def test_caps_are_respected_and_keep_nearest_tokens():
     _, pts = synthetic_frame(0, 5000)
     out = preprocess_points(pts, CFG)
