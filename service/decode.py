@@ -229,7 +229,8 @@ def decode_points(data: bytes, filename: str | None, limits: Limits) -> tuple[np
         points = _decode_open3d(data, fmt, limits)
     finite = np.isfinite(points).all(axis=1)
     dropped = int((~finite).sum())
-    points = np.ascontiguousarray(points[finite], dtype=np.float32)
+    # compress, not points[finite]: numpy's boolean row indexing of a 2-D array is several times slower
+    points = np.ascontiguousarray(points if dropped == 0 else np.compress(finite, points, axis=0), np.float32)
     if len(points) < limits.min_points:
         raise _bad(
             "too-few-points",
