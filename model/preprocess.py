@@ -132,9 +132,7 @@ def _dense_rank(values: np.ndarray) -> np.ndarray:
     """Rank of each value among the distinct values (equal values, equal rank), from one unstable sort."""
     order = np.argsort(values)
     ordered = values.take(order)
-    fresh = np.empty(len(values), np.int64)
-    fresh[0] = 0
-    np.not_equal(ordered[1:], ordered[:-1], out=fresh[1:], casting="unsafe")
+    fresh = np.concatenate([[False], ordered[1:] != ordered[:-1]])  # a value unlike the one before it
     rank = np.empty(len(values), np.int64)
     rank[order] = np.cumsum(fresh)
     return rank
