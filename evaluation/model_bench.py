@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from model.checkpoint import DEFAULT_CHECKPOINT
 from model.config import VARIANTS
 
 PAPER_A100_FPS = {"late-fusion": 95.0, "prfusion": 65.0, "prfusion++": 40.0}
@@ -245,7 +246,7 @@ def _default_dataset() -> Path | None:
 def main(args: argparse.Namespace) -> int:
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     if args.runtime and args.variants == ",".join(VARIANTS):
-        variants = ["prfusion++"]  # --runtime measures shipped checkpoints; the served one by default
+        variants = [DEFAULT_CHECKPOINT.stem]  # --runtime: shipped checkpoints, the served one by default
     unknown = [v for v in variants if v not in VARIANTS]
     if unknown:
         raise SystemExit(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")

@@ -19,7 +19,9 @@ from model.config import ModelConfig, TrainingConfig, load_config
 
 FORMAT = "prfusion-checkpoint/1"
 CHECKPOINT_DIR = Path(__file__).resolve().parent / "checkpoints"
-DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "prfusion++.pt"
+# The served model: the fused network with both single-sensor experts, the one that holds when a sensor is
+# degraded or missing (docs/MODEL.md § "The shipped checkpoints").
+DEFAULT_CHECKPOINT = CHECKPOINT_DIR / "prfusion++-robust-experts.pt"
 
 
 def file_sha256(path: str | Path) -> str:

@@ -88,7 +88,7 @@ class Embedder:
     def load(
         cls, checkpoint: str | Path | None = None, device: str = "cpu", precision: str = "fp32"
     ) -> Embedder:
-        """Load a checkpoint (None: the shipped model/checkpoints/prfusion++.pt)."""
+        """Load a checkpoint (None: the served default, model.checkpoint.DEFAULT_CHECKPOINT)."""
         path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
         payload = read_checkpoint(path)
         model = build_model(payload["config"])

@@ -22,7 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", help="address to bind (default 127.0.0.1; others need API keys)")
     parser.add_argument("--port", type=int, help="port (default 8000)")
     parser.add_argument("--data-dir", type=Path, help="place store directory (default ./var)")
-    parser.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped prfusion++)")
+    parser.add_argument(
+        "--checkpoint", type=Path, help="model checkpoint (default: the served prfusion++-robust-experts)"
+    )
     parser.add_argument("--keys-file", type=Path, help="API keys file: role:TOKEN per line")
     parser.add_argument("--rig", type=Path, help="default rig, a calib.json file (default: SynthTown's)")
     parser.add_argument("--log-level", choices=["debug", "info", "warning", "error"])

@@ -27,7 +27,7 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     data_dir: Path = Path("var")
-    checkpoint: Path | None = None  # None: the shipped model/checkpoints/prfusion++.pt
+    checkpoint: Path | None = None  # None: model.checkpoint.DEFAULT_CHECKPOINT (prfusion++-robust-experts)
     device: str = "cpu"
     api_keys: str = Field("", repr=False)  # "reader:TOKEN,operator:TOKEN,admin:TOKEN"
     keys_file: Path | None = None  # same format, one or more per line, '#' comments

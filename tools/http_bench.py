@@ -36,7 +36,9 @@ _PER_CLIENT = 8
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    parser.add_argument("--checkpoint", type=Path, help="model checkpoint (default: the shipped prfusion++)")
+    parser.add_argument(
+        "--checkpoint", type=Path, help="model checkpoint (default: the served prfusion++-robust-experts)"
+    )
     parser.add_argument("--clients", default="1,4,16", help="concurrency levels, comma separated")
     parser.add_argument(
         "--queries",

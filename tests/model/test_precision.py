@@ -1,5 +1,5 @@
 """bf16 autocast behind the ``precision`` setting (issue 23): unit-length descriptors close to fp32, the
-same ranking on the shipped prfusion++, and fp32 left exactly as it was."""
+same ranking on the served default model, and fp32 left exactly as it was."""
 
 from __future__ import annotations
 
