@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -19,6 +20,9 @@ from model.checkpoint import DEFAULT_CHECKPOINT, build_model, file_sha256, read_
 from model.config import CAMERA, LIDAR, ModelConfig
 from model.preprocess import FramePoints, PreparedFrame, PreprocessConfig, prepare_frame
 from sensordata.geometry import Calibration
+
+if TYPE_CHECKING:
+    from model.graph import ExportedGraph
 
 # Arithmetic of the forward pass: "fp32", or "bf16" autocast (matmuls and convolutions in bfloat16, on
 # CPUs with AMX / AVX-512-BF16 markedly faster; descriptors drift from fp32 by ~1e-3, docs/BENCHMARKS.md).
@@ -76,6 +80,7 @@ class Embedder:
         # 2-core CPU and rises beyond (docs/experiments/2026-12-14-network-speed.md).
         self.max_batch: int = 8
         self.preprocess_config: PreprocessConfig = config.preprocess
+        self.graph: ExportedGraph | None = None  # use_graph: an onnxruntime export for two-sensor queries
         self._uses_images = config.uses_images
         self._uses_points = config.uses_points
         # The sensor sets it answers from, the full set first (ModelConfig.sensor_sets).
@@ -134,19 +139,58 @@ class Embedder:
         frame = prepare_frame(image, points, calib, self.preprocess_config)
         return dataclasses.replace(frame, is_map=True) if is_map else frame
 
-    @torch.inference_mode()
+    def use_graph(self, directory: str | Path, threads: int | None = None) -> None:
+        """Answer the frames an export of this checkpoint computes (``prfusion export onnx``; queries with
+        both sensors, model/graph.py) on onnxruntime; the others stay in torch. Descriptors agree with
+        torch's to float rounding (``prfusion export onnx`` reports the largest difference)."""
+        if self.precision != "fp32":
+            raise ValueError(f"an exported graph computes in fp32, not in {self.precision}")
+        if torch.device(self.device).type != "cpu":
+            raise ValueError(f"an exported graph runs on the CPU, not on device {self.device}")
+        from model.graph import ExportedGraph
+
+        graph = ExportedGraph(directory, threads)
+        if graph.checkpoint_sha256 != self.checkpoint_sha256:
+            source = self.checkpoint_path or "CHECKPOINT"
+            raise ValueError(
+                f"{directory} holds an export of checkpoint {graph.checkpoint_sha256[:12]}… "
+                f"({graph.variant}), but the model is {self.checkpoint_sha256[:12]}… ({self.variant}); "
+                "export it again: "
+                f"prfusion export onnx --checkpoint {source} --out {directory}"
+            )
+        self.graph = graph
+
+    @property
+    def runtime(self) -> str:
+        """What computes the descriptors: "torch", or "onnxruntime" (two-sensor queries; the rest torch)."""
+        return "onnxruntime" if self.graph is not None else "torch"
+
     def embed_prepared(self, frames: Sequence[PreparedFrame]) -> np.ndarray:
         out = np.zeros((len(frames), self.descriptor_dim), dtype=np.float32)
-        bf16 = self.precision == "bf16"
-        for start in range(0, len(frames), self.max_batch):
-            chunk = frames[start : start + self.max_batch]
-            batch = collate(chunk).to(self.device)
-            with torch.autocast(torch.device(self.device).type, dtype=torch.bfloat16, enabled=bf16):
-                descriptors = self.model(batch)
-            if bf16:  # unit length again in fp32 (the last normalisation ran in bfloat16)
-                descriptors = torch.nn.functional.normalize(descriptors.float(), dim=1)
-            out[start : start + len(chunk)] = descriptors.float().cpu().numpy()
+        graph = self.graph
+        on_graph = [i for i, f in enumerate(frames) if graph is not None and graph.accepts(f)]
+        in_torch = sorted(set(range(len(frames))) - set(on_graph))
+        passes: list[tuple[list[int], Callable[[Sequence[PreparedFrame]], np.ndarray]]] = [
+            (in_torch, self._forward)
+        ]
+        if graph is not None:
+            passes.append((on_graph, graph.run))
+        for indices, forward in passes:
+            for start in range(0, len(indices), self.max_batch):
+                chunk = indices[start : start + self.max_batch]
+                out[chunk] = forward([frames[i] for i in chunk])
         return out
+
+    @torch.inference_mode()
+    def _forward(self, frames: Sequence[PreparedFrame]) -> np.ndarray:
+        """One eager forward pass of at most ``max_batch`` frames."""
+        bf16 = self.precision == "bf16"
+        batch = collate(frames).to(self.device)
+        with torch.autocast(torch.device(self.device).type, dtype=torch.bfloat16, enabled=bf16):
+            descriptors = self.model(batch)
+        if bf16:  # unit length again in fp32 (the last normalisation ran in bfloat16)
+            descriptors = torch.nn.functional.normalize(descriptors.float(), dim=1)
+        return descriptors.float().cpu().numpy()
 
     def embed(
         self,

@@ -25,11 +25,11 @@ from model.backbones import PointBackbone
 from model.batch import Batch, collate
 from model.embedder import Embedder
 from model.fusion import LocalFusion
+from model.graph import PREPROCESS_FORMAT, ExportedGraph
 from model.network import block_columns
 from model.preprocess import PreparedFrame, prepare_frame
 from sensordata.geometry import Calibration
 
-PREPROCESS_FORMAT = "prfusion-onnx-preprocess/1"
 OPSET = 18
 INPUT_NAMES = (
     "images",
@@ -214,25 +214,17 @@ def export_onnx(
     spec = preprocess_spec(embedder, calib)
     (out / "preprocess.json").write_text(json.dumps(spec, indent=2) + "\n")
     if verify:
-        spec["verify_max_abs_diff"] = verify_export(model_path, embedder, frames)
+        spec["verify_max_abs_diff"] = verify_export(out, embedder, frames)
     return spec
 
 
-def verify_export(model_path: Path, embedder: Embedder, frames: list[PreparedFrame]) -> float:
+def verify_export(directory: Path, embedder: Embedder, frames: list[PreparedFrame]) -> float:
     """Max |ORT - eager| over the example frames (batched and one by one)."""
-    import onnxruntime as ort
-
-    from model.preprocess import collate_arrays
-
-    session = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
-    names = {i.name for i in session.get_inputs()}
-    worst = 0.0
-    for group in (frames, frames[:1], frames[1:]):
-        feeds = {k: v for k, v in collate_arrays(group).items() if k in names}
-        got = session.run(None, feeds)[0]
-        want = embedder.embed_prepared(group)
-        worst = max(worst, float(np.abs(got - want).max()))
-    return worst
+    graph = ExportedGraph(directory)
+    return max(
+        float(np.abs(graph.run(group) - embedder.embed_prepared(group)).max())
+        for group in (frames, frames[:1], frames[1:])
+    )
 
 
 __all__ = ["INPUT_NAMES", "check_graph", "export_onnx", "prepare_frame", "scatter_add_nodes"]

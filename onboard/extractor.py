@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 
-from model.preprocess import PreparedFrame, PreprocessConfig, collate_arrays, fit_rig, prepare_frame
+from model.graph import ExportedGraph
+from model.preprocess import PreparedFrame, fit_rig, prepare_frame
 from sensordata.geometry import Calibration
 
-PREPROCESS_FORMAT = "prfusion-onnx-preprocess/1"  # model/export.py writes it
 _BLANK_IMAGE = np.zeros((8, 8, 3), np.uint8)  # as model/embedder.py: unused modalities get a stand-in
 _NO_POINTS = np.zeros((0, 4), np.float32)
 
@@ -24,24 +22,15 @@ class Extractor:
     """
 
     def __init__(self, directory: str | Path, threads: int | None = None):
-        self.directory = Path(directory)
-        self.spec = json.loads((self.directory / "preprocess.json").read_text())
-        if self.spec.get("format") != PREPROCESS_FORMAT:
-            raise ValueError(f"{self.directory}: preprocess.json is not {PREPROCESS_FORMAT!r}")
-        self.config = PreprocessConfig.from_dict(self.spec["preprocess"])
+        self.graph = ExportedGraph(directory, threads)
+        self.directory = self.graph.directory
+        self.spec = self.graph.spec
+        self.config = self.graph.config
         self.rig = Calibration.from_dict(self.spec["rig"]) if self.spec["rig"] else None
-        self.variant: str = self.spec["variant"]
-        self.checkpoint_sha256: str = self.spec["checkpoint_sha256"]
-        self.descriptor_dim: int = int(self.spec["descriptor"]["dim"])
-        options = ort.SessionOptions()
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.inter_op_num_threads = 1
-        if threads is not None:
-            options.intra_op_num_threads = threads
-        self.session = ort.InferenceSession(
-            str(self.directory / self.spec["onnx"]["file"]), options, providers=["CPUExecutionProvider"]
-        )
-        self._input_names = {i.name for i in self.session.get_inputs()}
+        self.variant: str = self.graph.variant
+        self.checkpoint_sha256: str = self.graph.checkpoint_sha256
+        self.descriptor_dim: int = self.graph.descriptor_dim
+        self.session = self.graph.session
 
     def rig_for(self, image_rgb: np.ndarray, points_xyzi: np.ndarray) -> Calibration | None:
         """The rig the network gets for this frame: the exported rig fitted to the image (None: no LFM),
@@ -60,8 +49,7 @@ class Extractor:
 
     def run(self, frames: list[PreparedFrame]) -> np.ndarray:
         """B×dim float32 descriptors of prepared frames, in one graph run."""
-        feeds = {k: v for k, v in collate_arrays(frames).items() if k in self._input_names}
-        return self.session.run(None, feeds)[0]
+        return self.graph.run(frames)
 
     def descriptor(self, image_rgb: np.ndarray, points_xyzi: np.ndarray) -> np.ndarray:
         """The descriptor (dim float32) of one frame: H×W×3 uint8 RGB, N×4 (or N×3) LiDAR points."""

@@ -70,6 +70,9 @@ class Settings(BaseSettings):
     # Forward-pass arithmetic (model/embedder.py PRECISIONS): "bf16" autocast is faster on CPUs with AMX,
     # its descriptors drift from fp32 by ~1e-3 (docs/BENCHMARKS.md); a map and its queries may mix them.
     precision: Literal["fp32", "bf16"] = "fp32"
+    # A `prfusion export onnx` directory of the served checkpoint: queries with both sensors then run on
+    # onnxruntime (model/graph.py), the rest in torch; fp32 only. None: everything in torch.
+    onnx_dir: Path | None = None
     faiss_threads: int = Field(1, ge=0)
 
     # Place index (index/ann.py): exact flat search up to index_flat_max places, then index_ann.

@@ -51,7 +51,10 @@ StartupHook = Callable[["ServiceState"], None]
 def default_embedder(settings: Settings) -> EmbedderLike:
     from model.embedder import Embedder
 
-    return Embedder.load(settings.checkpoint, device=settings.device, precision=settings.precision)
+    embedder = Embedder.load(settings.checkpoint, device=settings.device, precision=settings.precision)
+    if settings.onnx_dir is not None:  # checked here, before any worker starts, as well as used in-process
+        embedder.use_graph(settings.onnx_dir, threads=settings.torch_threads or None)
+    return embedder
 
 
 def store_options(settings: Settings) -> dict[str, Any]:
@@ -185,6 +188,7 @@ class ServiceState:
                 "event": "ready",
                 "variant": embedder.variant,
                 "descriptor_dim": embedder.descriptor_dim,
+                "runtime": getattr(embedder, "runtime", "torch"),
                 "places": places,
                 "load_s": round(time.perf_counter() - started, 2),
             },
@@ -240,6 +244,7 @@ class ServiceState:
             self.settings.device,
             threads,
             precision=self.settings.precision,
+            onnx_dir=self.settings.onnx_dir,
             on_restart=self.metrics.worker_restarts.inc,
         )
 

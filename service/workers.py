@@ -69,7 +69,12 @@ def _warm_up(embedder: Any) -> None:
 
 
 def _serve(
-    conn: Connection, checkpoint: str | None, device: str, torch_threads: int, precision: str = "fp32"
+    conn: Connection,
+    checkpoint: str | None,
+    device: str,
+    torch_threads: int,
+    precision: str = "fp32",
+    onnx_dir: str | None = None,
 ) -> None:
     """Worker process main: load the model, then answer ("embed", frames) until the pipe closes."""
     _keep_freed_memory()
@@ -81,6 +86,8 @@ def _serve(
 
         configure_threads(torch_threads=torch_threads)
         embedder = Embedder.load(checkpoint, device=device, precision=precision)
+        if onnx_dir is not None:
+            embedder.use_graph(onnx_dir, threads=torch_threads)
     except Exception as err:  # reported to the service, which stays not-ready and says why
         conn.send(("error", f"{type(err).__name__}: {err}"))
         return
@@ -119,8 +126,10 @@ class ModelProcess:
         start_timeout_s: float = 300.0,
         on_restart: Callable[[], None] | None = None,
         precision: str = "fp32",
+        onnx_dir: Path | None = None,
     ) -> None:
         self.precision = precision
+        self.onnx_dir = str(onnx_dir) if onnx_dir is not None else None
         self.checkpoint = str(checkpoint) if checkpoint is not None else None
         self.checkpoint_sha256 = checkpoint_sha256
         self.device = device
@@ -146,7 +155,14 @@ class ModelProcess:
         conn, child_conn = context.Pipe()
         process = context.Process(
             target=_serve,
-            args=(child_conn, self.checkpoint, self.device, self.torch_threads, self.precision),
+            args=(
+                child_conn,
+                self.checkpoint,
+                self.device,
+                self.torch_threads,
+                self.precision,
+                self.onnx_dir,
+            ),
             name=self.name,
             daemon=True,
         )
@@ -233,6 +249,7 @@ def start_model_processes(
     torch_threads: int,
     on_restart: Callable[[], None] | None = None,
     precision: str = "fp32",
+    onnx_dir: Path | None = None,
 ) -> list[ModelProcess]:
     """``count`` workers, started side by side (each takes seconds to import torch and load)."""
     workers = [
@@ -244,6 +261,7 @@ def start_model_processes(
             f"prfusion-model-{i}",
             on_restart=on_restart,
             precision=precision,
+            onnx_dir=onnx_dir,
         )
         for i in range(count)
     ]

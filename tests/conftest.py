@@ -20,7 +20,7 @@ import pytest
 from index.milvus_local import LocalMilvus
 from model.checkpoint import init_checkpoint
 from sensordata.rigs import SYNTHTOWN_CALIBRATION
-from tests.helpers.service import TINY_MODEL
+from tests.helpers.service import TINY_MODEL, TINY_ROBUST
 
 # a short time tick: a Strong read waits one to two ticks (index/milvus.py), 20 ms keeps those tests quick;
 # the server's gracefulTime is LocalMilvus's default, which the store's default commit wait covers
@@ -46,6 +46,18 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("ckpt") / "tiny-prfusion++.pt"
     init_checkpoint(path, "prfusion++", overrides=TINY_MODEL, seed=0)
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_robust_export(tmp_path_factory) -> tuple[Path, Path]:
+    """(checkpoint, its `prfusion export onnx` directory): tens of seconds of tracing, once a session."""
+    from model.export import export_onnx
+
+    root = tmp_path_factory.mktemp("robust-onnx")
+    checkpoint = root / "tiny-robust.pt"
+    init_checkpoint(checkpoint, "prfusion++", overrides=TINY_ROBUST, seed=0)
+    export_onnx(checkpoint, root / "export", SYNTHTOWN_CALIBRATION)
+    return checkpoint, root / "export"
 
 
 @pytest.fixture

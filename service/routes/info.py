@@ -41,6 +41,7 @@ async def info(request: Request, state: ServiceState = Depends(service_state)) -
         checkpoint_sha256=embedder.checkpoint_sha256,
         uses_calibration=bool(embedder.uses_calibration),
         precision=settings.precision,
+        runtime=getattr(embedder, "runtime", "torch"),
         sensor_sets=[list(sensors) for sensors in embedder.sensor_sets],
         index_backend=index_info.get("backend"),
         index_type=index_info.get("index_type"),

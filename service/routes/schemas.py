@@ -252,6 +252,11 @@ class InfoResponse(BaseModel):
         "fp32",
         description="forward-pass arithmetic (PRFUSION_PRECISION); bf16 descriptors differ from fp32 ~1e-3",
     )
+    runtime: Literal["torch", "onnxruntime"] = Field(
+        "torch",
+        description="what computes query descriptors (PRFUSION_ONNX_DIR: onnxruntime for queries with both "
+        "sensors, torch for the rest)",
+    )
     sensor_sets: list[list[str]] = Field(
         examples=[[["camera", "lidar"], ["camera"], ["lidar"]]],
         description="the sensor sets a query may come from (the others answer 422 sensor-required)",

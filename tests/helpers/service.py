@@ -31,6 +31,18 @@ TINY_MODEL = {
     "fusion_zero_init": False,
 }
 
+# An untrained model with every branch a query can take: the missing-sensor path, single-sensor blocks and a
+# gate that weighs queries only (a map frame takes the fixed block weights), as the served default has.
+TINY_ROBUST = {
+    **TINY_MODEL,
+    "missing_sensor_path": True,
+    "camera_block": True,
+    "lidar_block": True,
+    "block_gate": True,
+    "gate_queries_only": True,
+    "block_weights": {"f_gfm": 0.5, "2d": 1.0, "3d": 1.0, "cam": 0.7, "lidar": 0.9},
+}
+
 
 class LiveServer:
     """uvicorn serving ``app`` on a socket bound here (port chosen by the OS), in a thread."""
