@@ -3,6 +3,7 @@ held-out town, each sensor degradation at two strengths, each sensor missing and
 
     python -m evaluation.matrix run --server MODEL=URL ... --token T --dataset TOWN --hard-dataset HARD \\
         --out DIR
+    python -m evaluation.matrix offline --model MODEL=CKPT ... --dataset TOWN --hard-dataset HARD --out DIR
     python -m evaluation.matrix table --out DIR        # matrix.json, matrix.md, matrix.png from DIR/cells
     python -m evaluation.matrix compare --before OLD --after NEW   # before -> after, issue 20's checks
 
@@ -396,6 +397,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     run.add_argument("--out", required=True, type=Path)
     run.add_argument("--seed", type=int, default=0, help="seed of the degradations")
     run.add_argument("--k", type=int, default=25)
+    offline = sub.add_parser(
+        "offline", help="the same cells in process, no servers (evaluation/matrix_offline.py)"
+    )
+    offline.add_argument(
+        "--model", action="append", required=True, help="MODEL=CHECKPOINT.pt, once per row (e.g. points=x.pt)"
+    )
+    offline.add_argument("--dataset", required=True, type=Path, help="the held-out town")
+    offline.add_argument("--hard-dataset", type=Path, help="the held-out hard-tier town")
+    offline.add_argument("--out", required=True, type=Path)
+    offline.add_argument("--seed", type=int, default=0, help="seed of the degradations")
+    offline.add_argument("--threads", type=int, default=2, help="torch threads")
     table = sub.add_parser("table", help="matrix.json / matrix.md / matrix.png from the cell reports")
     table.add_argument("--out", required=True, type=Path)
     table.add_argument("--models", default=",".join(SENSORS), help="row order, comma-separated")
@@ -416,6 +428,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         servers = dict(item.split("=", 1) for item in args.server)
         count = run_cells(servers, args.token, args.dataset, args.hard_dataset, args.out, args.seed, args.k)
         print(f"matrix: {count} cells queried -> {args.out / 'cells'}")
+        return 0
+    if args.command == "offline":
+        from evaluation.matrix_offline import run_offline
+
+        models = {name: Path(path) for name, path in (item.split("=", 1) for item in args.model)}
+        count = run_offline(models, args.dataset, args.hard_dataset, args.out, args.seed, args.threads)
+        print(f"matrix: {count} cells embedded in process -> {args.out / 'cells'}")
         return 0
     models = [m for m in args.models.split(",") if (args.out / "cells" / m).is_dir()]
     if not models:
