@@ -224,6 +224,8 @@ def build_matrix(out: Path, models: Sequence[str]) -> dict[str, Any]:
                 }
                 meta.setdefault("database_size", {})[column.slug] = report["database_size"]
                 meta.setdefault("datasets", {})[column.slug] = report["dataset"]["path"]
+                if report.get("in_process"):  # evaluation/matrix_offline.py, not through HTTP
+                    meta["in_process"] = True
             else:
                 row[column.label] = {"AR@1": None, "note": "not measured (the run stopped before this cell)"}
         rows[model] = row
@@ -377,8 +379,9 @@ def plot_matrix(matrix: dict[str, Any], path: Path) -> Path:
             ax.text(j, i, text, ha="center", va="center", fontsize=7)
     ax.set_xticks(range(len(labels)), labels, rotation=60, ha="right", fontsize=7)
     ax.set_yticks(range(len(models)), models, fontsize=8)
+    how = "in process" if matrix.get("in_process") else "through HTTP"
     ax.set_title(
-        "AR@1 (%) through HTTP; '=' equals clean by construction, n/a: a needed sensor is missing", fontsize=8
+        f"AR@1 (%) {how}; '=' equals clean by construction, n/a: a needed sensor is missing", fontsize=8
     )
     fig.colorbar(image, ax=ax, fraction=0.02, pad=0.01)
     fig.tight_layout()

@@ -50,7 +50,7 @@ def test_offline_cells_read_as_an_http_run(town, checkpoints, tmp_path, capsys):
     assert rows["prfusion++"]["no-camera"]["note"] == "n/a (refused: needs both sensors)"
     late = rows["late-fusion"]["no-lidar"]
     assert late["queries"] == 8 and 0.0 <= late["AR@1"] <= 100.0
-    assert matrix["database_size"]["clean"] == 6
+    assert matrix["database_size"]["clean"] == 6 and matrix["in_process"] is True
 
     # the clean cell is model.evaluate's figure for that checkpoint and town
     embedder = Embedder.load(checkpoints["prfusion++"])
