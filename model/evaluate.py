@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from model.embedder import Embedder
 from model.network import block_columns
+from model.preprocess import fit_rig
 from model.recall import one_percent_n, recall_at_n, top1_hits
 from sensordata.degrade import degrade_dataset, parse_spec
 from sensordata.frame import CONDITIONS, Dataset
@@ -56,11 +57,15 @@ def query_frame(image: np.ndarray, points: np.ndarray, mode: str, index: int):
 def embed_run(
     embedder: Embedder, run, use_calib: bool, mode: str = "clean", is_map: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A run's descriptors (``is_map``: as the map, the database run) and its positions."""
+    """A run's descriptors (``is_map``: as the map, the database run) and its positions. Each frame gets
+    the rig as the service fits it (``fit_rig``: none when no LiDAR point falls in the image)."""
     prepared = []
     for i, frame in enumerate(tqdm(run, desc=f"{embedder.variant} {run.name}", leave=False)):
         image, points = query_frame(frame.image, frame.points, mode, i)
-        prepared.append(embedder.prepare(image, points, run.calib if use_calib else None, is_map))
+        calib = run.calib if use_calib else None
+        if calib is not None and image is not None and points is not None:
+            calib = fit_rig(calib, (image.shape[1], image.shape[0]), np.asarray(points))[0]
+        prepared.append(embedder.prepare(image, points, calib, is_map))
     return embedder.embed_prepared(prepared), run.poses[:, :2]
 
 
