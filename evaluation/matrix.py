@@ -166,20 +166,30 @@ def run_cells(
                 if err.status != 422 or not str(err.problem.get("type", "")).endswith("sensor-required"):
                     print(f"matrix {model} | {column.label}: FAILED {err}", flush=True)
                     continue
-                target.mkdir(parents=True, exist_ok=True)
-                (target / REFUSED).write_text(json.dumps({"status": err.status, "detail": err.detail}) + "\n")
-                print(f"matrix {model} | {column.label}: refused ({err.detail})", flush=True)
+                record_refused(target, model, column, err.status, err.detail)
                 continue
             except Exception as err:  # one failed cell (a timeout, a dead server) must not end the matrix
                 print(f"matrix {model} | {column.label}: FAILED {type(err).__name__}: {err}", flush=True)
                 continue
             done += 1
-            print(
-                f"matrix {model} | {column.label}: AR@1 {report['AR@1']:.1f} over {report['query_count']} "
-                f"queries in {time.perf_counter() - started:.0f} s ({time.strftime('%H:%M:%S')})",
-                flush=True,
-            )
+            print_cell(model, column, report, started)
     return done
+
+
+def record_refused(target: Path, model: str, column: Column, status: int, detail: str) -> None:
+    """A one-sensor cell the model refused (422 sensor-required): n/a in the table, not queried again."""
+    target.mkdir(parents=True, exist_ok=True)
+    (target / REFUSED).write_text(json.dumps({"status": status, "detail": detail}) + "\n")
+    print(f"matrix {model} | {column.label}: refused ({detail})", flush=True)
+
+
+def print_cell(model: str, column: Column, report: dict[str, Any], started: float) -> None:
+    """One progress line per measured cell."""
+    print(
+        f"matrix {model} | {column.label}: AR@1 {report['AR@1']:.1f} over {report['query_count']} "
+        f"queries in {time.perf_counter() - started:.0f} s ({time.strftime('%H:%M:%S')})",
+        flush=True,
+    )
 
 
 def _command(url: str, dataset: Path, out: Path, spec: str, seed: int, k: int) -> str:

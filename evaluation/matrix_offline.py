@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from evaluation.matrix import REFUSED, cell_dir, cell_status, run_order
+from evaluation.matrix import REFUSED, cell_dir, cell_status, print_cell, record_refused, run_order
 from model.embedder import Embedder
 from model.evaluate import QueryEmbeddings, TownEmbeddings, embed_run, score
 from sensordata.degrade import degrade_dataset, parse_spec
@@ -62,9 +62,7 @@ def run_offline(
                 try:
                     embedder.sensors_used(mode != "no-camera", mode != "no-lidar")
                 except ValueError as err:
-                    target.mkdir(parents=True, exist_ok=True)
-                    (target / REFUSED).write_text(json.dumps({"status": 422, "detail": str(err)}) + "\n")
-                    print(f"matrix {model} | {column.label}: refused ({err})", flush=True)
+                    record_refused(target, model, column, 422, str(err))
                     continue
             elif column.spec:
                 cell_town = degrade_dataset(base, parse_spec(column.spec), seed)
@@ -89,9 +87,5 @@ def run_offline(
             target.mkdir(parents=True, exist_ok=True)
             (target / "report.json").write_text(json.dumps(report, indent=1) + "\n")
             done += 1
-            print(
-                f"matrix {model} | {column.label}: AR@1 {report['AR@1']:.1f} over {report['query_count']} "
-                f"queries in {time.perf_counter() - started:.0f} s ({time.strftime('%H:%M:%S')})",
-                flush=True,
-            )
+            print_cell(model, column, report, started)
     return done

@@ -169,7 +169,7 @@ class Embedder:
         out = np.zeros((len(frames), self.descriptor_dim), dtype=np.float32)
         graph = self.graph
         on_graph = [i for i, f in enumerate(frames) if graph is not None and graph.accepts(f)]
-        in_torch = sorted(set(range(len(frames))) - set(on_graph))
+        in_torch = [i for i, f in enumerate(frames) if graph is None or not graph.accepts(f)]
         passes: list[tuple[list[int], Callable[[Sequence[PreparedFrame]], np.ndarray]]] = [
             (in_torch, self._forward)
         ]
