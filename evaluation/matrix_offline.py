@@ -18,7 +18,7 @@ import torch
 
 from evaluation.matrix import REFUSED, cell_dir, cell_status, print_cell, record_refused, run_order
 from model.embedder import Embedder
-from model.evaluate import QueryEmbeddings, TownEmbeddings, embed_run, score
+from model.evaluate import QueryEmbeddings, TownEmbeddings, embed_run, query_hits, score
 from sensordata.degrade import degrade_dataset, parse_spec
 from sensordata.registry import open_dataset
 
@@ -83,6 +83,7 @@ def run_offline(
                 "checkpoint": str(checkpoint),
                 "checkpoint_sha256": embedder.checkpoint_sha256,
                 "in_process": True,
+                "hits": query_hits(town),  # what `python -m evaluation.paired --matrix` compares
             }
             target.mkdir(parents=True, exist_ok=True)
             (target / "report.json").write_text(json.dumps(report, indent=1) + "\n")

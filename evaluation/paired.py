@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from evaluation import matrix
 from evaluation.plots import plot_misses
 from evaluation.report import QueryKey, top1_hits
 
@@ -80,6 +81,51 @@ def hits_folder(folder: Path, tag: str | None = None) -> dict[str, dict[QueryKey
     return {
         label: {(f"{tag}/{d}", run, frame): hit for (d, run, frame), hit in hits.items()}
         for label, hits in pooled.items()
+    }
+
+
+def matrix_hits(
+    folder: Path, cells: Sequence[str] | None = None, tag: str | None = None
+) -> dict[str, dict[QueryKey, bool]]:
+    """The hits of a robustness matrix folder (`python -m evaluation.matrix run` or `offline`), pooled per
+    model over its cells: each query's dataset reads ``[tag/]cell/dataset``, so a degraded pass of a town
+    is further queries, not a duplicate of the clean one. A cell of a sensor the model does not read is
+    its clean cell, as in the matrix table; only the cells every model has (none is n/a or refused) pool,
+    so the models are compared on the same queries. ``cells`` (labels or folder names) narrows them."""
+    root = folder / "cells"
+    models = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+    if not models:
+        raise ValueError(f"{folder} holds no matrix cells (write them with python -m evaluation.matrix)")
+    wanted = matrix.columns()
+    if cells is not None:
+        known = {name for c in wanted for name in (c.label, c.slug)}
+        if unknown := set(cells) - known:
+            raise ValueError(
+                f"no matrix column {', '.join(sorted(unknown))}; known: {', '.join(sorted(known))}"
+            )
+        wanted = [c for c in wanted if c.label in cells or c.slug in cells]
+    reports: dict[str, dict[str, Path]] = {}
+    for model in models:
+        clean = matrix.cell_dir(folder, model, matrix.Column("clean")) / "report.json"
+        for column in wanted:
+            path = matrix.cell_dir(folder, model, column) / "report.json"
+            if not path.is_file() and matrix.cell_status(model, column) == "same as clean":
+                path = clean
+            if path.is_file():
+                reports.setdefault(column.label, {})[model] = path
+    shared = [label for label, by_model in reports.items() if len(by_model) == len(models)]
+    if not shared:
+        raise ValueError(f"{folder}: no cell that every model ({', '.join(models)}) has a report for")
+    if left := [c.label for c in wanted if c.label not in shared]:
+        log.info("%s: pooled %d cells, left out %s", folder, len(shared), ", ".join(left))
+    prefix = f"{tag}/" if tag else ""
+    return {
+        model: {
+            (f"{prefix}{label}/{d}", run, frame): hit
+            for label in shared
+            for (d, run, frame), hit in report_hits(json.loads(reports[label][model].read_text())).items()
+        }
+        for model in models
     }
 
 
@@ -166,6 +212,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="also every `python -m model.evaluate --hits` file in this folder, labelled by checkpoint stem; "
         "repeat it for folders of other training seeds of the same models, which pool as further queries",
     )
+    parser.add_argument(
+        "--matrix",
+        type=Path,
+        action="append",
+        default=[],
+        help="a robustness matrix folder (python -m evaluation.matrix run/offline): its models over the "
+        "cells every model has; repeat it for other training seeds of the same models (further queries)",
+    )
+    parser.add_argument(
+        "--cells",
+        help="with --matrix: only these cells (comma-separated column labels, e.g. clean,lidar-beams=8)",
+    )
     parser.add_argument("--reference", required=True, help="the LABEL every other model is compared with")
     parser.add_argument("--json", action="store_true", help="print the results as JSON instead of a table")
     parser.add_argument(
@@ -185,7 +243,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         folders = [hits_folder(f, tag=str(f) if len(args.hits_dir) > 1 else None) for f in args.hits_dir]
     except ValueError as error:
         parser.error(str(error))
-    if args.plot and len(folders) < 2:
+    if args.matrix:
+        if folders or hits:
+            parser.error("--matrix pools matrix cells: give no --hits-dir or LABEL=REPORT.json beside it")
+        cells = args.cells.split(",") if args.cells else None
+        try:
+            folders = [
+                matrix_hits(f, cells, tag=str(f) if len(args.matrix) > 1 else None) for f in args.matrix
+            ]
+        except ValueError as error:
+            parser.error(str(error))
+    elif args.cells:
+        parser.error("--cells selects matrix cells: give --matrix")
+    if args.plot and (len(folders) < 2 or args.matrix):
         parser.error("--plot draws misses per training seed: give several --hits-dir")
     if len(folders) == 1:
         hits.update(folders[0])

@@ -7,6 +7,7 @@ import json
 import pytest
 
 from evaluation.matrix import main
+from evaluation.paired import main as paired_main
 from model.checkpoint import init_checkpoint
 from model.embedder import Embedder
 from model.evaluate import embed_town, score
@@ -56,6 +57,12 @@ def test_offline_cells_read_as_an_http_run(town, checkpoints, tmp_path, capsys):
     embedder = Embedder.load(checkpoints["prfusion++"])
     expected = score(embedder, embed_town(embedder, open_dataset(town)))["ar1_exact"]
     assert rows["prfusion++"]["clean"]["AR@1"] == pytest.approx(expected, abs=1e-3)
+
+    # each cell keeps its queries' top-1 hits, so `evaluation.paired --matrix` compares models query by query
+    clean = json.loads((out / "cells" / "prfusion++" / "clean" / "report.json").read_text())
+    assert 0 < len(clean["hits"]) <= clean["query_count"]  # a query with no positive is not scored
+    assert paired_main(["--reference", "prfusion++", "--matrix", str(out)]) == 0
+    assert "| late-fusion |" in capsys.readouterr().out
 
     # a second run finds every cell reported and embeds nothing
     assert main([*argv, "--threads", "1"]) == 0

@@ -136,3 +136,56 @@ def test_a_model_scored_on_fewer_queries_is_a_usage_error_not_a_traceback(tmp_pa
     _hits_file(tmp_path / "h", "short", "a", [True])
     with pytest.raises(SystemExit):
         main(["--reference", "ref", "--hits-dir", str(tmp_path / "h")])
+
+
+def _matrix(folder, cells: dict[str, dict[str, list[int | None]]]) -> None:
+    """A matrix folder: cells[model][column] is that cell's top-1 answers (as `_report`)."""
+    for model, columns in cells.items():
+        for column, top1 in columns.items():
+            target = folder / "cells" / model / column
+            target.mkdir(parents=True)
+            (target / "report.json").write_text(json.dumps(_report("town", top1)))
+
+
+def test_matrix_cells_pool_per_model_and_seeds_pool_as_further_queries(tmp_path, capsys):
+    """Each cell is further queries; a cell one model lacks (refused) is left out for all; a cell of a
+    sensor a model does not read is its clean cell; --cells narrows; a second --matrix (another training
+    seed) adds its queries."""
+    seed0, seed1 = tmp_path / "s0", tmp_path / "s1"
+    _matrix(
+        seed0,
+        {
+            "ref": {"clean": [0, 1, 2, 3], "lidar-beams=8": [0, 1, 2, 0], "no-lidar": [0, 0, 0, 0]},
+            "other": {"clean": [0, 1, 2, 3], "lidar-beams=8": [0, 0, 0, 3]},
+        },
+    )
+    _matrix(
+        seed1,
+        {
+            "ref": {"clean": [0, 1, 2, 3], "lidar-beams=8": [0, 1, 2, 3]},
+            "other": {"clean": [0, 1, 2, 0], "lidar-beams=8": [0, 0, 2, 3]},
+        },
+    )
+    assert main(["--reference", "ref", "--json", "--matrix", str(seed0)]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert (row["queries"], row["wins"], row["losses"]) == (8, 2, 1)  # no-lidar: "other" has no such cell
+    assert main(["--reference", "ref", "--json", "--matrix", str(seed0), "--cells", "lidar-beams=8"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert (row["queries"], row["wins"], row["losses"]) == (4, 2, 1)
+    assert main(["--reference", "ref", "--json", "--matrix", str(seed0), "--matrix", str(seed1)]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert (row["queries"], row["wins"], row["losses"]) == (16, 4, 1)
+    _matrix(
+        tmp_path / "m",
+        {
+            "points": {"clean": [0, 1, 2, 3], "lidar-beams=8": [0, 1, 0, 0]},
+            "image-gem": {"clean": [0, 1, 2, 0]},
+        },
+    )
+    assert main(["--reference", "points", "--json", "--matrix", str(tmp_path / "m")]) == 0
+    (row,) = json.loads(capsys.readouterr().out)  # image-gem's lidar-beams=8 is its clean cell
+    assert (row["queries"], row["wins"], row["losses"]) == (8, 1, 1)
+    with pytest.raises(SystemExit):
+        main(["--reference", "ref", "--matrix", str(seed0), "--cells", "cam-blur=9"])
+    with pytest.raises(SystemExit):
+        main(["--reference", "ref", "--cells", "clean"])
