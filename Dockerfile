@@ -19,11 +19,15 @@ COPY tools ./tools
 COPY synth ./synth
 COPY evaluation ./evaluation
 RUN pip install --no-cache-dir --no-deps -e . \
+ && prfusion export onnx --out /app/onnx \
  && useradd --system --uid 10001 --home-dir /data prfusion \
  && mkdir -p /data && chown prfusion /data
 
 USER prfusion
+# Two-sensor queries run on the served checkpoint's onnxruntime graph, exported above (README § "Threads").
+# With another PRFUSION_CHECKPOINT, export that one and point PRFUSION_ONNX_DIR at it, or set it empty (torch).
 ENV PRFUSION_DATA_DIR=/data \
+    PRFUSION_ONNX_DIR=/app/onnx \
     OMP_NUM_THREADS=2
 VOLUME ["/data"]
 EXPOSE 8000

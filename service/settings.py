@@ -99,6 +99,13 @@ class Settings(BaseSettings):
     log_level: str = "info"
     demo: bool = False
 
+    @field_validator("checkpoint", "keys_file", "onnx_dir", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, value: object) -> object:
+        """``PRFUSION_ONNX_DIR=`` (empty) unsets a path, e.g. one a container image sets, instead of naming
+        the working directory."""
+        return None if isinstance(value, str) and not value.strip() else value
+
     @field_validator("log_level")
     @classmethod
     def _known_level(cls, value: str) -> str:

@@ -8,6 +8,7 @@ import io
 import stat
 import time
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import cv2
 import httpx
@@ -43,6 +44,16 @@ def test_settings_from_env(monkeypatch, tmp_path):
     keys_file = tmp_path / "keys"
     keys_file.write_text("admin:zzz\n")
     assert Settings(keys_file=keys_file).key_table() == {"abc": "reader", "zzz": "admin"}
+
+
+def test_an_empty_path_variable_unsets_the_path(monkeypatch):
+    """The container image sets PRFUSION_ONNX_DIR; `-e PRFUSION_ONNX_DIR=` turns it off, not into '.'."""
+    monkeypatch.setenv("PRFUSION_ONNX_DIR", "")
+    monkeypatch.setenv("PRFUSION_CHECKPOINT", " ")
+    settings = Settings()
+    assert settings.onnx_dir is None and settings.checkpoint is None
+    monkeypatch.setenv("PRFUSION_ONNX_DIR", "/app/onnx")
+    assert Settings().onnx_dir == Path("/app/onnx")
 
 
 def test_keyring_roles():
