@@ -118,12 +118,19 @@ def matrix_hits(
         raise ValueError(f"{folder}: no cell that every model ({', '.join(models)}) has a report for")
     if left := [c.label for c in wanted if c.label not in shared]:
         log.info("%s: pooled %d cells, left out %s", folder, len(shared), ", ".join(left))
+    read: dict[Path, dict[QueryKey, bool]] = {}  # a clean report stands in for many cells: read it once
+
+    def hits_of(path: Path) -> dict[QueryKey, bool]:
+        if path not in read:
+            read[path] = report_hits(json.loads(path.read_text()))
+        return read[path]
+
     prefix = f"{tag}/" if tag else ""
     return {
         model: {
             (f"{prefix}{label}/{d}", run, frame): hit
             for label in shared
-            for (d, run, frame), hit in report_hits(json.loads(reports[label][model].read_text())).items()
+            for (d, run, frame), hit in hits_of(reports[label][model]).items()
         }
         for model in models
     }
